@@ -139,6 +139,8 @@ class Decision:
     predicted_t: np.ndarray  # (K+1,) s, relative to t
     predicted_s: dict[str, np.ndarray]  # vid -> (K+1,) m
     predicted_v: dict[str, np.ndarray]  # vid -> (K+1,) m/s
+    score_ml: tuple[float, ...] = ()  # per order, what the choice minimised (merge_order.search); () = fuel_ml
+    chosen_score_ml: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -210,6 +212,7 @@ class ControlConfig:
     lead_range_s: float = 5.0  # s
     cache_entries: int = 64
     gap_ref_speed: float = params.GAP_REF_SPEED  # m/s  gap reference uses max(v_i0, this), see params
+    progress_weight: float = params.PROGRESS_WEIGHT  # -  order score: fuel + this x cruise fuel of the distance shortfall
     main_tail: bool = True  # merge orders end with a mainline member when non-members follow it
     safety_filter: bool = True  # u = min(u_LQ, u_safe) against every same-lane leader (rsu/safety.py)
     safety_margin_m: float = SAFETY_MARGIN_M  # m
@@ -265,7 +268,7 @@ class ControlConfig:
             dt=self.dt, horizon_s=self.horizon_s, weights=self.weights, v_desired=self.v_desired,
             gap_headway=self.gap_headway, gap_ref_margin=self.gap_ref_margin, acc_min=self.acc_min,
             acc_max=self.acc_max, terminal=self.terminal, a_nominal=self.a_nominal,
-            gap_ref_speed=self.gap_ref_speed,
+            gap_ref_speed=self.gap_ref_speed, progress_weight=self.progress_weight,
         )
 
     def tracker_config(self) -> TrackerConfig:
@@ -559,6 +562,7 @@ class RampController:
             float(res.fuel_ml[res.chosen]), ms, res.cache_hit, traj["t"],
             {vid: traj["s"][:, i] for i, vid in enumerate(order)},
             {vid: traj["v"][:, i] for i, vid in enumerate(order)},
+            tuple(float(f) for f in res.score_ml), float(res.score_ml[res.chosen]),
         ))
         by = {o.vid: o for o in main + ramp}
         return [Member(vid, by[vid].origin, by[vid].length, v0[vid]) for vid in order]
@@ -642,7 +646,8 @@ class RampController:
             events.append(Decision(t, g.gid, "replan", "kept", (order,), (float(traj["fuel_ml"]),), order,
                                    float(traj["fuel_ml"]), 0.0, True, traj["t"],
                                    {vid: traj["s"][:, i] for i, vid in enumerate(order)},
-                                   {vid: traj["v"][:, i] for i, vid in enumerate(order)}))
+                                   {vid: traj["v"][:, i] for i, vid in enumerate(order)},
+                                   (float(traj["score_ml"]),), float(traj["score_ml"])))
         g.members = members
         g.tracker = GroupTracker(g.gid, members, self._tcfg)
 

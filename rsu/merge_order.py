@@ -5,7 +5,9 @@
   its pattern, e.g. "mrm" = main, ramp, main.
 * Prediction: the finite-horizon LQ tracker (eq. 5-7) of the string in that order, its inputs
   clipped to [Acc_min, Acc_max] (and to -v/dt: a vehicle stops, it does not reverse).
-* Score: total eq. 8 fuel of the group over the horizon, sum_k sum_i f(v_ik, u_ik) dt.
+* Score: total eq. 8 fuel of the group over the horizon, sum_k sum_i f(v_ik, u_ik) dt, plus
+  (progress_weight > 0) the cruise fuel of the distance the group falls short of driving the
+  horizon at v_desired (`progress_penalty`), so that slowing down is not scored as a saving.
 * Choice: the cheapest; ties (relative 1e-9) go to the lexicographically smallest pattern with
   'm' < 'r' (mainline first), so the result never depends on float noise or dict order.
 * FCFS (the paper's point of comparison): merge the two lanes by ETA to the merge point.
@@ -50,6 +52,7 @@ __all__ = [
     "fcfs_pattern",
     "search",
     "predict_order",
+    "progress_penalty",
 ]
 
 TIE_RTOL = 1e-9  # relative fuel difference treated as a tie
@@ -90,6 +93,7 @@ class SearchConfig:
     terminal: str = "dare"  # "dare" | "q"
     a_nominal: float = params.A_NOMINAL  # m/s^2, FCFS ETA of ramp vehicles
     gap_ref_speed: float = 0.0  # m/s, the gap reference uses max(v_i0, this); 0 = the paper's r
+    progress_weight: float = 0.0  # -, x cruise fuel per m for the distance short of v_desired x horizon; 0 = fuel only
 
     @property
     def steps(self) -> int:
@@ -111,6 +115,8 @@ class SearchConfig:
             raise ParameterError(prefix + "gap_ref_margin", "a fraction in [0, 1]", self.gap_ref_margin)
         if self.terminal not in ("dare", "q"):
             raise ParameterError(prefix + "terminal", "one of dare|q", self.terminal)
+        if not (math.isfinite(self.progress_weight) and self.progress_weight >= 0):
+            raise ParameterError(prefix + "progress_weight", "a weight >= 0", self.progress_weight)
         if not (math.isfinite(self.gap_ref_speed) and self.gap_ref_speed >= 0):
             raise ParameterError(prefix + "gap_ref_speed", "a speed >= 0 m/s", self.gap_ref_speed)
 
@@ -135,13 +141,18 @@ class Veh:
 class SearchResult:
     patterns: list[str]
     orders: list[tuple[str, ...]]
-    fuel_ml: np.ndarray  # per pattern, mL over the horizon
+    fuel_ml: np.ndarray  # per pattern, eq. 8 fuel over the horizon, mL
     chosen: int
     policy: str
     lead: bool
     elapsed_s: float
     cache_hit: bool
     allowed: np.ndarray | None = None  # per pattern: may be chosen (None: all)
+    score_ml: np.ndarray | None = None  # per pattern, what the choice minimises: fuel_ml + progress_penalty
+
+    def __post_init__(self) -> None:
+        if self.score_ml is None:
+            self.score_ml = self.fuel_ml
 
     @property
     def order(self) -> tuple[str, ...]:
@@ -426,7 +437,8 @@ def _forward_batch(
         v += t1
         if lead:
             c -= dc
-    return (acc.sum(axis=0) + params.FUEL_B0 * n * cfg.steps) * dt
+    fuel = (acc.sum(axis=0) + params.FUEL_B0 * n * cfg.steps) * dt
+    return fuel, p.sum(axis=0)
 
 
 def _exact_q_terminal(
@@ -436,6 +448,7 @@ def _exact_q_terminal(
     mdl = reduced_model(n, cfg.dt, lead)
     w = mdl.w_unit * v_pred
     fuel = np.empty(len(pats))
+    dist = np.empty(len(pats))
     vidx = np.arange(mdl.n_gaps, mdl.m)
     for o, p in enumerate(pats):
         qd, rd = pattern_weights(p, lead, cfg.weights)
@@ -444,7 +457,20 @@ def _exact_q_terminal(
         sol = finite_horizon(mdl.A, mdl.B, np.diag(rd), cfg.steps, Q, q, Q, q, w)
         X, U = simulate(mdl.A, mdl.B, sol.K, sol.ff, z0[o], w, cfg.acc_min, cfg.acc_max, vidx, cfg.dt)
         fuel[o] = float(np.sum(fuel_rate(X[:-1, vidx], U)) * cfg.dt)
-    return fuel
+        dist[o] = float(np.sum(X[:-1, vidx]) * cfg.dt + 0.5 * np.sum(U) * cfg.dt * cfg.dt)
+    return fuel, dist
+
+
+def progress_penalty(dist: np.ndarray, n: int, cfg: SearchConfig) -> np.ndarray:
+    """Fuel (mL) the group would still burn, cruising at v_desired, to cover the distance it falls
+    short of n x v_desired x horizon, times cfg.progress_weight.
+
+    Eq. 8 integrated over a fixed horizon is smallest for the order that slows the group most
+    (fuel per second falls with speed): an order that stops mainline vehicles behind a ramp queue
+    "saves" fuel by not driving. The penalty scores every order at equal progress instead.
+    """
+    per_m = float(fuel_rate(np.array(cfg.v_desired), np.array(0.0))) / cfg.v_desired  # mL/m
+    return cfg.progress_weight * per_m * (n * cfg.v_desired * cfg.horizon_s - np.asarray(dist))
 
 
 def search(
@@ -488,15 +514,17 @@ def search(
             gains = None
     z0, r = _initial_and_reference(idx, arr, pred, cfg)
     if cfg.terminal == "q":
-        fuel = _exact_q_terminal(pats, z0, r, v_pred, n, lead, cfg)
+        fuel, dist = _exact_q_terminal(pats, z0, r, v_pred, n, lead, cfg)
     else:
         if gains is None:  # fcfs with the DARE terminal: one pattern
             gains = _gather_one(pats[0], lead, n, cfg, cache)
-        fuel = _forward_batch(gains, idx, arr, r, pred, cfg)
+        fuel, s_end = _forward_batch(gains, idx, arr, r, pred, cfg)
+        dist = s_end - float(np.sum(arr["s"]))
+    score = fuel + progress_penalty(dist, n, cfg) if cfg.progress_weight > 0 else fuel
     allowed = None
     if main_tail and policy == "optimal" and M >= 1:
         allowed = np.array([p.endswith("m") for p in pats])
-    cand = fuel if allowed is None else np.where(allowed, fuel, np.inf)
+    cand = score if allowed is None else np.where(allowed, score, np.inf)
     best = float(np.min(cand))
     chosen = int(np.flatnonzero(cand <= best + TIE_RTOL * abs(best))[0])
     vids = [x.vid for x in list(main) + list(ramp)]
@@ -505,6 +533,7 @@ def search(
         patterns=list(pats),
         orders=orders,
         fuel_ml=fuel,
+        score_ml=score,
         chosen=chosen,
         policy=policy,
         lead=lead,
@@ -548,7 +577,7 @@ def predict_order(
     cfg: SearchConfig,
     cache: PatternCache | None = None,
 ) -> dict[str, np.ndarray]:
-    """Predicted trajectory of one order: t (N+1,), s, v (N+1, n), u (N, n), fuel_ml, in merge order."""
+    """Predicted trajectory of one order: t (N+1,), s, v (N+1, n), u (N, n), fuel_ml, score_ml, in merge order."""
     n = len(pattern)
     lead = pred is not None
     arr = _vehicle_arrays(main, ramp)
@@ -574,4 +603,6 @@ def predict_order(
     for k in range(cfg.steps):
         s[k + 1] = s[k] + V[k] * cfg.dt + 0.5 * U[k] * cfg.dt * cfg.dt
     t = np.arange(cfg.steps + 1) * cfg.dt
-    return {"t": t, "s": s, "v": V, "u": U, "fuel_ml": np.array(float(np.sum(fuel_rate(V[:-1], U)) * cfg.dt))}
+    fuel = float(np.sum(fuel_rate(V[:-1], U)) * cfg.dt)
+    score = fuel + float(progress_penalty(np.sum(s[-1] - s[0]), n, cfg)) if cfg.progress_weight > 0 else fuel
+    return {"t": t, "s": s, "v": V, "u": U, "fuel_ml": np.array(fuel), "score_ml": np.array(score)}

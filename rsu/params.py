@@ -64,6 +64,7 @@ Q_SPEED_MAIN = 0.11  # 1/(m/s)^2
 Q_SPEED_RAMP = 0.03  # 1/(m/s)^2
 R_ACCEL_MAIN = 0.44  # 1/(m/s^2)^2
 R_ACCEL_RAMP = 0.44  # 1/(m/s^2)^2
+PROGRESS_WEIGHT = 0.0  # -  rsu/merge_order.progress_penalty; 0 = the paper: an order scores its horizon fuel (eq. 8) alone
 GAP_REF_MARGIN = 0.10  # -  the gap reference is (1 + margin) x Gap_min; 0 = the paper's r
 GAP_REF_SPEED = V_DESIRED  # m/s  ... with Gap_min's speed floored at this (closed loop): a ramp
 #                                vehicle that entered control slowly (v_i0 ~ 5-15 m/s) still gets the

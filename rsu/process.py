@@ -224,7 +224,7 @@ class RsuNode:
                                 l_main=max(0.0, ev.main_buffer[1] - ev.main_buffer[0]))
             self._pub_group.put(msg)
         elif isinstance(ev, Decision):
-            ranked = sorted(range(len(ev.orders)), key=lambda i: (ev.fuel_ml[i], i))[:CANDIDATES_MAX]
+            ranked = ranked_orders(ev)
             cands = [CandidateScore(pattern=self.core.pattern(ev.orders[i]), fuel_ml=max(0.0, ev.fuel_ml[i]),
                                     feasible=True) for i in ranked]
             msg = PlanAnnounce(group_id=ev.group_id, sim_time=ev.t, order=list(ev.chosen),
@@ -340,7 +340,7 @@ class RsuRecording:
                 self.rec.log_leader(k, t, ev.vid)
             elif isinstance(ev, Decision):
                 g = self._groups.get(ev.group_id)
-                ranked = sorted(range(len(ev.orders)), key=lambda i: (ev.fuel_ml[i], i))[:CANDIDATES_MAX]
+                ranked = ranked_orders(ev)
                 leader = (g.ramp[0] if g and g.ramp else ev.chosen[0]) if ev.chosen else ""
                 self.rec.log_decision(k, t, ev.group_id, leader, list(ev.chosen),
                                       [(list(ev.orders[i]), float(ev.fuel_ml[i])) for i in ranked],
@@ -370,11 +370,18 @@ def _quantile(xs: list[float], q: float) -> float | None:
     return xs[i]
 
 
+def ranked_orders(ev: Decision) -> list[int]:
+    """Indices of the decision's best CANDIDATES_MAX orders, by the score the choice minimised."""
+    score = ev.score_ml or ev.fuel_ml
+    return sorted(range(len(ev.orders)), key=lambda i: (score[i], i))[:CANDIDATES_MAX]
+
+
 def event_record(ev: object) -> dict:
     """One line of decisions.jsonl."""
     if isinstance(ev, Decision):
         return {"type": "decision", "t": ev.t, "group_id": ev.group_id, "reason": ev.reason, "policy": ev.policy,
-                "chosen": list(ev.chosen), "chosen_fuel_ml": ev.chosen_fuel_ml, "n_orders": len(ev.orders),
+                "chosen": list(ev.chosen), "chosen_fuel_ml": ev.chosen_fuel_ml, "chosen_score_ml": ev.chosen_score_ml,
+                "n_orders": len(ev.orders),
                 "cache_hit": ev.cache_hit}
     if isinstance(ev, GroupFormed):
         return {"type": "group", "t": ev.t, "group_id": ev.group_id, "main": list(ev.main), "ramp": list(ev.ramp),

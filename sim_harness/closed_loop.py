@@ -124,6 +124,9 @@ class AgentDriven:
 
     def _init_driving(self, world) -> None:
         world.declare_columns(mode=("str", "autonomous"), cmd_accel="float", cmd_age_s=("float", -1.0))
+        z = world.scenario.zones
+        # lane discipline in the RSU's area: mainline buffer start to merging-area end (see _apply)
+        self.discipline_span = (z.main_control[0] - z.main_buffer_max_m, z.merging_area[1])
         self.controlled_now: set[str] = set()  # read by the metrics (Gap_min on controlled vehicles)
         self.orphans: set[str] = set()  # agent died: SUMO drives
         self.last_action: dict[str, Action] = {}
@@ -136,8 +139,14 @@ class AgentDriven:
             a = acts[vid]
             commanded = a.mode == "commanded"
             world.set_accel(vid, a.accel, exact=commanded)
-            if world.states()[vid].origin == "main":  # controlled mainline vehicles keep their lane (II-A)
-                world.hold_lane(vid, commanded)
+            st = world.states()[vid]
+            if st.origin == "main":
+                # Controlled mainline vehicles keep their lane (II-A). So do mainline vehicles in the
+                # other through lanes, inside the RSU's area: a cut-in into the merge lane lands,
+                # unplanned, in front of a vehicle tracking its plan (SUMO's lane changer accepts a
+                # few metres ahead of a slower follower), below that follower's Gap_min.
+                lo, hi = self.discipline_span
+                world.hold_lane(vid, commanded or (through_lane(st.edge, st.lane) > 0 and lo <= st.s <= hi))
             world.annotate(vid, mode=a.mode, cmd_accel=a.accel if a.mode == "commanded" else float("nan"),
                            cmd_age_s=a.cmd_age_s)
             if self.last_action.get(vid) is not a:

@@ -72,8 +72,6 @@ def test_ideal_run_has_no_collision_and_bounded_commands(ideal):
     assert cmd["cmd_accel"].max() <= 2.499 + 1e-9 and cmd["cmd_accel"].min() >= -2.987 - 1e-9
 
 
-@pytest.mark.xfail(reason="known gap (issue 5): one Gap_min episode of a controlled vehicle remains in the "
-                          "first 60 s of scenario1, seed 3", strict=False)
 def test_ideal_run_keeps_gap_min_on_controlled_vehicles(ideal):
     _, s = ideal
     # the paper's hard constraint, where it imposes it: on vehicles under RSU control (metrics.py)

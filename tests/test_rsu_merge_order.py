@@ -123,7 +123,8 @@ def _brute_force(main, ramp, pred, cfg: SearchConfig):
                 u[i] = min(max(u[i], lo), cfg.acc_max)
                 fuel += _fuel(x[n + i], u[i]) * DT
             x = A @ x + B @ u
-        out.append(("".join("m" if o.origin == "main" else "r" for o in order), fuel))
+        dist = float(np.sum(x[:n]) - sum(o.s for o in order))
+        out.append(("".join("m" if o.origin == "main" else "r" for o in order), fuel, dist))
     return out
 
 
@@ -149,11 +150,29 @@ def test_search_matches_brute_force(M, N, lead):
     bf = _brute_force(main, ramp, pred, cfg)
     assert len(res.patterns) == math.comb(M + N, N) == len(bf)
     got = dict(zip(res.patterns, res.fuel_ml))
-    for pat, fuel in bf:
+    for pat, fuel, _ in bf:
         assert got[pat] == pytest.approx(fuel, rel=1e-8)
-    best = min(f for _, f in bf)
-    want = min(p for p, f in bf if f <= best * (1 + 1e-9))
+    best = min(f for _, f, _ in bf)
+    want = min(p for p, f, _ in bf if f <= best * (1 + 1e-9))
     assert res.pattern == want
+
+
+@pytest.mark.parametrize("M,N", [(2, 2), (3, 3), (1, 4)])
+def test_progress_penalty_scores_equal_progress(M, N):
+    # brute-force positions: score = fuel + cruise fuel per m x shortfall against n x v_desired x horizon
+    cfg = SearchConfig(progress_weight=1.0)
+    main, ramp, pred = _group(M, N, seed=5 + M, lead=True)
+    res = search(main, ramp, pred, cfg, PatternCache())
+    per_m = _fuel(cfg.v_desired, 0.0) / cfg.v_desired  # mL/m
+    n = M + N
+    want = {p: f + per_m * (n * cfg.v_desired * cfg.horizon_s - d) for p, f, d in _brute_force(main, ramp, pred, cfg)}
+    got = dict(zip(res.patterns, res.score_ml))
+    for pat, sc in want.items():
+        assert got[pat] == pytest.approx(sc, rel=1e-8)
+    assert dict(zip(res.patterns, res.fuel_ml)) == pytest.approx({p: f for p, f, _ in _brute_force(main, ramp, pred, cfg)}, rel=1e-8)
+    assert res.pattern == min(want, key=lambda p: (want[p], p))
+    plan = predict_order(res.pattern, main, ramp, pred, cfg, PatternCache())
+    assert float(plan["score_ml"]) == pytest.approx(want[res.pattern], rel=1e-6)
 
 
 @pytest.mark.parametrize("M,N", [(1, 1), (2, 1), (2, 2)])
@@ -161,7 +180,7 @@ def test_search_q_terminal_matches_brute_force(M, N):
     cfg = SearchConfig(terminal="q")
     main, ramp, pred = _group(M, N, seed=3, lead=True)
     res = search(main, ramp, pred, cfg)
-    bf = dict(_brute_force(main, ramp, pred, cfg))
+    bf = {p: f for p, f, _ in _brute_force(main, ramp, pred, cfg)}
     for pat, fuel in zip(res.patterns, res.fuel_ml):
         assert fuel == pytest.approx(bf[pat], rel=1e-8)
     assert res.pattern == min(bf, key=lambda p: (bf[p], p))
