@@ -79,6 +79,8 @@ PING_PERIOD_S = 0.02  # s between pings
 RSS_PERIOD_S = 0.5  # s between /proc scans
 CONNECT_TIMEOUT_S = 120.0  # s a helper keeps trying to reach the run's router
 TRAJ_COLUMNS = ("step", "vid", "x", "y", "speed", "accel", "mode")
+FEEDER_STARTUP_S = 5.0  # s from launching the feeders to their first period (imports, session)
+RIG_WARMUP_S = 5.0  # s of replay left out of the rig's statistics (the RSU's table fills, groups form)
 KB = 1024.0  # bytes
 MB = 1024.0 * 1024.0  # bytes
 
@@ -307,6 +309,50 @@ def role_ping(a: argparse.Namespace) -> None:
     Path(a.result).write_text(json.dumps({"rtt": rtt, "lost": len(sent), "cpu_s": ru.ru_utime + ru.ru_stime}))
 
 
+def role_feeder(a: argparse.Namespace) -> None:
+    """Stand-in for a pooled agent worker (one session, one publisher and liveliness token per vehicle):
+    replays recorded vehicle states as BSMs, every vehicle of a period in one burst, 10 Hz on the wall
+    clock from `--start` (wall s); a vehicle's token is undeclared when it leaves the recording."""
+    from messages import j2735, keys
+    from messages.schema import Bsm
+    from messages.transport import Publisher
+
+    periods = json.loads(Path(a.data).read_text())
+    s = _connect(a.endpoint)
+    pubs: dict[str, Publisher] = {}
+    tokens: dict[str, Any] = {}
+    seq: dict[str, int] = {}
+    late = 0  # periods published more than half a period behind the wall schedule
+    try:
+        for k, (t, rows) in enumerate(periods):
+            present = {r[0] for r in rows}
+            for vid in sorted(set(tokens) - present):
+                tokens.pop(vid).undeclare()
+                pubs.pop(vid).close()
+            for vid in sorted(present - set(tokens)):
+                pubs[vid] = Publisher(s, keys.bsm(SITE, vid))
+                tokens[vid] = s.liveliness().declare_token(keys.alive_agent(SITE, vid))
+            delay = a.start + k * a.period - time.time()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5 * a.period:
+                late += 1
+            for vid, x, y, sp, edge, lane, origin, speed, accel in rows:
+                q = seq[vid] = seq.get(vid, -1) + 1
+                pubs[vid].put(Bsm(msg_cnt=q % j2735.MSG_CNT_MOD, temp_id=j2735.temp_id(vid, 1), sec_mark=j2735.sec_mark(t),
+                                  vid=vid, x=x, y=y, s=sp, edge=edge, lane=lane, origin=origin, speed=speed,
+                                  heading=90.0, accel=accel, length=5.0, width=1.8, sim_time=t, wall_time=time.time(),
+                                  seq=q))
+        for tok in tokens.values():
+            tok.undeclare()
+        for pub in pubs.values():
+            pub.close()
+    finally:
+        s.close()
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    Path(a.result).write_text(json.dumps({"periods": len(periods), "late": late, "cpu_s": ru.ru_utime + ru.ru_stime}))
+
+
 # ==================================================================================================
 # the benchmark
 # ==================================================================================================
@@ -444,6 +490,8 @@ def one_run(name: str, strategy: str, options: dict, a: argparse.Namespace, tmp:
         fig["realtime_overruns"] = s["robustness"]["realtime_overruns"]
         fig["rejected"] = s["v2x"]["rejected"]
         fig["cmd_age_ms"] = {"p50": s["v2x"]["cmd_age_p50_ms"], "p99": s["v2x"]["cmd_age_p99_ms"]}
+        fig["control"] = {k: s["control"].get(k) for k in ("groups", "decisions", "replans", "search_ms_mean",
+                                                           "search_ms_max", "commanded_steps")}
         fig["aoi_ms"] = {"p50": s["v2x"]["aoi_p50_ms"], "p99": s["v2x"]["aoi_p99_ms"]}
     obs = results.get("observer")
     if obs is not None:
@@ -502,6 +550,112 @@ def _spawn_latency(obs: dict) -> dict:
     d["agents_without_bsm"] = sum(1 for v, t0 in SpawnLog.times.items() if t0 > ready and v not in obs["first_bsm_ns"])
     d["excluded_before_observer"] = sum(1 for t0 in SpawnLog.times.values() if t0 <= ready)
     return d
+
+
+def replay_periods(traj: Path, t0: float, t1: float) -> list[tuple[float, list[list]]]:
+    """Every step in [t0, t1) of a lockstep run's trajectories.parquet as BSM rows
+    [vid, x, y, s, edge, lane (through-lane index), origin, speed, accel], vehicles in file order."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from sim_harness.network import through_lane
+
+    cols = ["t", "vid", "x", "y", "s", "edge", "lane", "origin", "speed", "accel"]
+    tbl = pq.read_table(traj, columns=cols)
+    tbl = tbl.filter(pc.and_(pc.greater_equal(tbl["t"], t0), pc.less(tbl["t"], t1)))
+    d = {c: tbl.column(c).to_pylist() for c in cols}
+    periods: dict[float, list[list]] = {}
+    for i, t in enumerate(d["t"]):
+        periods.setdefault(t, []).append([
+            d["vid"][i], d["x"][i], d["y"][i], d["s"][i], d["edge"][i], through_lane(d["edge"][i], d["lane"][i]),
+            d["origin"][i], max(0.0, d["speed"][i]), min(max(d["accel"][i], -20.0), 20.0)])
+    return sorted(periods.items())
+
+
+def rig_run(a: argparse.Namespace, tmp: Path, traj: Path, window: tuple[float, float]) -> dict:
+    """The real RSU process (realtime clock) fed the BSMs of ~100 vehicles at 10 Hz by `a.workers` feeder
+    processes replaying a lockstep run's recorded states, with the observer and ping/pong attached."""
+    from messages import keys
+    from messages.session import Router, open_session
+    from sim_harness.closed_loop import rsu_config
+    from sim_harness.scenario import load_scenario
+    from sim_harness.strategies import RunContext
+
+    t0, t1 = window
+    periods = replay_periods(traj, t0, t1)
+    owner: dict[str, int] = {}
+    for _t, rows in periods:  # round robin over the workers, in order of appearance
+        for r in rows:
+            owner.setdefault(r[0], len(owner) % a.workers)
+    data = []
+    for w in range(a.workers):
+        f = tmp / f"rig-feed{w}.json"
+        f.write_text(json.dumps([(t, [r for r in rows if owner[r[0]] == w]) for t, rows in periods]))
+        data.append(f)
+    ctx = RunContext(load_scenario("scenario1"), a.seed, tmp, "rig", "optimal_control", t1, 0.1, {"policy": "optimal"})
+    out = tmp / "rig"
+    out.mkdir(exist_ok=True)
+    print(f"[rig] RSU + {a.workers} feeders replaying t = {t0:g}..{t1:g} s ...", file=sys.stderr, flush=True)
+    me = os.getpid()
+    ticks0 = _machine_ticks()
+    with Router() as router, open_session("client", [router.endpoint]) as session:
+        ep = router.endpoint
+        up = threading.Event()
+        tok = session.liveliness().declare_subscriber(keys.alive_rsu(SITE), lambda smp: up.set(), history=True)
+        helpers = {"observer": Helper("observer", ep, tmp, parent=me, window_start=t0, record=True),
+                   "pong": Helper("pong", ep, tmp), "ping": Helper("ping", ep, tmp, payload=_bsm_bytes())}
+        conf = {"site": SITE, "seed": a.seed, "clock": "realtime", "speed": 1.0, **rsu_config(ctx)}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+        log = open(out / "rsu.log", "wb")
+        rsu = None
+        feeders: list[Helper] = []
+        try:
+            # the realtime RSU decides on the BSMs' sim times, not on its own clock; its epoch is nominal
+            conf["epoch"] = time.time() + FEEDER_STARTUP_S - t0
+            rsu = subprocess.Popen([sys.executable, "-m", "rsu.process", "--connect", ep, "--config-json", json.dumps(conf),
+                                    "--out", str(out), "--lifeline"], stdin=subprocess.PIPE, stdout=log, stderr=log,
+                                   env=env, cwd=ROOT)
+            if not up.wait(60.0):
+                raise RuntimeError(f"the RSU did not come up; see {out / 'rsu.log'}")
+            start = time.time() + FEEDER_STARTUP_S
+            feeders = [Helper("feeder", ep, tmp, data=f, start=start) for f in data]
+            results = [f.finish(timeout=t1 - t0 + 120.0) for f in feeders]
+        finally:
+            for f in feeders:
+                if f.p.poll() is None:
+                    f.p.kill()
+                    f.p.wait()
+            if rsu is not None:
+                assert rsu.stdin is not None
+                rsu.stdin.close()
+                try:
+                    rsu.wait(timeout=30.0)
+                except subprocess.TimeoutExpired:
+                    rsu.kill()
+                    rsu.wait()
+            log.close()
+            res = {k: h.finish() for k, h in helpers.items()}
+            tok.undeclare()
+    ticks1 = _machine_ticks()
+    warm = t0 + RIG_WARMUP_S
+    lat = loop_latency(res["observer"], res["ping"], (warm, t1))
+    lat["ping_payload_bytes"] = _bsm_bytes()
+    rsu_stats = json.loads((out / "rsu_stats.json").read_text()) if (out / "rsu_stats.json").exists() else {}
+    ctrl = rsu_stats.get("controller", {})
+    rsu_proc = [p for p in res["observer"]["procs"] if p["role"] == "rsu"]
+    hz = os.sysconf("SC_CLK_TCK")
+    machine = (ticks1[1] - ticks0[1]) / hz
+    return {
+        "source": "recorded states of the in-process lockstep run, replayed open loop",
+        "feeders": a.workers, "periods_replayed": len(periods), "warmup_s": RIG_WARMUP_S,
+        "rsu_cpu_s": round(rsu_proc[0]["cpu_s"], 2) if rsu_proc else None,
+        "rsu_rss_mb": round(rsu_proc[0]["rss"] / MB, 1) if rsu_proc else None,
+        "control": {k: ctrl.get(k) for k in ("groups", "decisions", "replans", "search_ms_mean", "search_ms_max")},
+        "rsu_cmd_sent": rsu_stats.get("cmd_sent"), "feeder_cpu_s": round(sum(r["cpu_s"] for r in results), 2),
+        "machine_busy_pct": round(100 * (ticks1[0] - ticks0[0]) / hz / machine, 1) if machine else None,
+        "feeder_late_periods": sum(r["late"] for r in results),
+        "latency": lat,
+    }
 
 
 def trajectories_equal(a: Path, b: Path) -> bool:
@@ -567,7 +721,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--workers", type=int, default=2, help="pooled worker processes (default 2)")
     ap.add_argument("--quick", action="store_true", help="smoke run: 60 s lockstep, 40 s realtime")
-    ap.add_argument("--skip", action="append", default=[], choices=["inproc", "pooled", "process", "realtime"],
+    ap.add_argument("--skip", action="append", default=[], choices=["inproc", "pooled", "process", "realtime", "rig"],
                     help="leave a run out (repeatable)")
     ap.add_argument("--keep", help="keep the run directories here (default: a temporary directory)")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "bench_closed_loop.json"))
@@ -601,6 +755,13 @@ def main(argv: list[str] | None = None) -> dict:
             rt = runs["realtime"]
             rt["latency"] = loop_latency(rt["_obs"], rt["_ping"], (w0, a.rt_duration + 1.0))
             rt["latency"]["ping_payload_bytes"] = bsm_bytes
+        if "rig" not in a.skip:
+            w0 = a.rt_duration - a.rt_window
+            traj = runs["inproc"]["_dir"] / "trajectories.parquet" if "inproc" in runs else None
+            if traj is None or runs["inproc"]["simulated_s"] < a.rt_duration:
+                ref = one_run("rig-source", "optimal_control_inproc", {}, a, tmp, a.rt_duration, {})
+                traj = ref["_dir"] / "trajectories.parquet"
+            rig = rig_run(a, tmp, traj, (w0, a.rt_duration))
         same = {}
         if "inproc" in runs:
             for p in ("pooled", "process"):
@@ -611,6 +772,10 @@ def main(argv: list[str] | None = None) -> dict:
             tmp_cm.cleanup()
 
     result = _result(runs, same, a)
+    if "rig" not in a.skip:
+        result["rig"] = rig
+        if rig["latency"]["loop_ms"].get("n"):
+            result["meets_goal"]["rig_loop_p99<=3ms"] = rig["latency"]["loop_ms"]["p99"] <= GOAL_LOOP_P99_MS
     _print(result)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -711,20 +876,36 @@ def _print(res: dict) -> None:
             d = L.get(k, {"n": 0})
             if d["n"]:
                 print(f"{k:22} {d['n']:6d} {d['p50']:8.3f} {d['p90']:8.3f} {d['p99']:8.3f} {d['max']:8.3f}")
+    rig = res.get("rig")
+    if rig:
+        L = rig["latency"]
+        ap = L["agents_per_period"]
+        print(f"\nrig (real RSU, realtime; {rig['feeders']} feeder processes replay recorded BSMs at 10 Hz), sim window "
+              f"{L['window_sim_s']}: vehicles per period min {ap['min']} p50 {ap['p50']} max {ap['max']}; "
+              f"{L['commands']} commands ({L['commands_unmatched']} unmatched); RSU CPU {rig['rsu_cpu_s']} s, "
+              f"search ms mean/max {rig['control']['search_ms_mean']}/{rig['control']['search_ms_max']}")
+        print(f"{'latency ms':22} {'n':>6} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8}")
+        for k in ("loop_ms", "reaction_ms", "send_to_cmd_ms", "raw_rtt_ms"):
+            d = L.get(k, {"n": 0})
+            if d["n"]:
+                print(f"{k:22} {d['n']:6d} {d['p50']:8.3f} {d['p90']:8.3f} {d['p99']:8.3f} {d['max']:8.3f}")
     print("goals: " + ", ".join(f"{k} {'OK' if v else 'MISSED'}" for k, v in res["meets_goal"].items()))
 
 
 def _helper_main(argv: list[str]) -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--role", required=True, choices=["observer", "ping", "pong"])
+    ap.add_argument("--role", required=True, choices=["observer", "ping", "pong", "feeder"])
     ap.add_argument("--endpoint", required=True)
     ap.add_argument("--result", required=True)
     ap.add_argument("--parent", type=int, default=0)
     ap.add_argument("--window-start", type=float, default=0.0)
     ap.add_argument("--record", action="store_true")
     ap.add_argument("--payload", type=int, default=240)
+    ap.add_argument("--data", help="feeder: JSON list of [t, rows] periods")
+    ap.add_argument("--start", type=float, default=0.0, help="feeder: wall time of the first period")
+    ap.add_argument("--period", type=float, default=0.1, help="feeder: s between periods")
     a = ap.parse_args(argv)
-    {"observer": role_observer, "ping": role_ping, "pong": role_pong}[a.role](a)
+    {"observer": role_observer, "ping": role_ping, "pong": role_pong, "feeder": role_feeder}[a.role](a)
 
 
 if __name__ == "__main__":

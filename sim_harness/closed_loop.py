@@ -438,6 +438,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     # --- the end ------------------------------------------------------------------------------
     def finish(self, world) -> dict:
         self.close()
+        if not hasattr(self, "spawner"):  # stopped (or failed) while starting up: nothing ran
+            return {"run": {"startup_incomplete": True}}
         rsu = _read_json(self.out / "rsu_stats.json")
         agents = _read_jsonl(self.out / AGENT_STATS_FILE)
         down = defaultdict(int)
@@ -500,7 +502,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self._closed = True
         if getattr(self, "spawner", None) is not None:
             self.spawner.close()
-        if self.rsu is not None:
+        if getattr(self, "rsu", None) is not None:
             _stop_process(self.rsu)
             self._rsu_log.close()
         for sub in getattr(self, "_subs", []):

@@ -267,8 +267,8 @@ def run_scenario(
         partial = True
         error = exc
     finally:
-        signal.signal(signal.SIGTERM, old_term)
-        # a second Ctrl-C while the run is being wound up must not lose its files
+        # a second Ctrl-C or a SIGTERM while the run is being wound up must not lose its files
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
         if bar is not None:
             bar.close()
@@ -279,58 +279,62 @@ def run_scenario(
             if error is None:
                 error = exc
         world.close()
-    wall = time.perf_counter() - wall0
-    summary = metrics.summary()
-    summary["safety"]["sumo_warnings"] = sumo_warning_counts(out_dir / SUMO_ERROR_LOG_FILE)
-    summary["demand"] = demand_section(world, metrics, metrics.t)
-    summary["cross_check"] = tripinfo_cross_check(out_dir / TRIPINFO_FILE, metrics)
-    summary["run"] = {
-        "scenario": scenario.name,
-        "strategy": strategy,
-        "seed": int(seed),
-        "duration_s": duration,
-        "simulated_s": metrics.t,
-        "step_s": float(step_s),
-        "steps": metrics.steps,
-        "wall_s": wall,
-        "wall_per_sim_s": wall / metrics.t if metrics.t > 0 else None,
-        "partial": partial,
-        "run_id": run_id,
-        "sumo_version": sumo_version(),
-        "out_dir": str(out_dir),
-    }
-    if error is not None:
-        summary["run"]["error"] = repr(error)
-    for key, section in extra.items():  # a strategy adds sections, and keys to the runner's own
-        if isinstance(section, dict) and isinstance(summary.get(key), dict):
-            for k, v in section.items():
-                summary[key].setdefault(k, v)
-        else:
-            summary.setdefault(key, section)
-    if recorder is not None:
-        try:
-            if hasattr(recorder, "log_summary"):
-                recorder.log_summary(summary)
-        finally:
-            recorder.close()
-    (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
-    _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows())
-    _write_csv(out_dir / "timeseries.csv", [
-        {"t": round(q.t, 3), "ramp_queue_veh": q.queue_veh, "ramp_queue_m": round(q.queue_m, 2),
-         "n_main": q.n_main, "n_ramp": q.n_ramp,
-         "mean_speed_main_mps": "" if math.isnan(q.mean_speed_main) else round(q.mean_speed_main, 3),
-         "mean_speed_ramp_mps": "" if math.isnan(q.mean_speed_ramp) else round(q.mean_speed_ramp, 3),
-         "ramp_crossed": q.ramp_crossed}
-        for q in metrics.samples
-    ])
-    signal.signal(signal.SIGINT, old_int)
+    try:
+        wall = time.perf_counter() - wall0
+        summary = metrics.summary()
+        summary["safety"]["sumo_warnings"] = sumo_warning_counts(out_dir / SUMO_ERROR_LOG_FILE)
+        summary["demand"] = demand_section(world, metrics, metrics.t)
+        summary["cross_check"] = tripinfo_cross_check(out_dir / TRIPINFO_FILE, metrics)
+        summary["run"] = {
+            "scenario": scenario.name,
+            "strategy": strategy,
+            "seed": int(seed),
+            "duration_s": duration,
+            "simulated_s": metrics.t,
+            "step_s": float(step_s),
+            "steps": metrics.steps,
+            "wall_s": wall,
+            "wall_per_sim_s": wall / metrics.t if metrics.t > 0 else None,
+            "partial": partial,
+            "run_id": run_id,
+            "sumo_version": sumo_version(),
+            "out_dir": str(out_dir),
+        }
+        if error is not None:
+            summary["run"]["error"] = repr(error)
+        for key, section in extra.items():  # a strategy adds sections, and keys to the runner's own
+            if isinstance(section, dict) and isinstance(summary.get(key), dict):
+                for k, v in section.items():
+                    summary[key].setdefault(k, v)
+            else:
+                summary.setdefault(key, section)
+        if recorder is not None:
+            try:
+                if hasattr(recorder, "log_summary"):
+                    recorder.log_summary(summary)
+            finally:
+                recorder.close()
+        (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
+        _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows())
+        _write_csv(out_dir / "timeseries.csv", [
+            {"t": round(q.t, 3), "ramp_queue_veh": q.queue_veh, "ramp_queue_m": round(q.queue_m, 2),
+             "n_main": q.n_main, "n_ramp": q.n_ramp,
+             "mean_speed_main_mps": "" if math.isnan(q.mean_speed_main) else round(q.mean_speed_main, 3),
+             "mean_speed_ramp_mps": "" if math.isnan(q.mean_speed_ramp) else round(q.mean_speed_ramp, 3),
+             "ramp_crossed": q.ramp_crossed}
+            for q in metrics.samples
+        ])
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
     if error is not None:
         raise error
     return summary
 
 
 def _make_recorder(ctx: RunContext, world: World):
-    """The harness's part of the run's Rerun recording (recording.rrd)."""
-    from .run_recording import RunRecorder  # noqa: PLC0415  (imports rerun only when recording)
+    """The harness's part of the run's Rerun recording (recording.rrd), written by a separate
+    writer process (sim_harness.run_recording): the harness itself never imports rerun."""
+    from .run_recording import RunRecorder  # noqa: PLC0415  (only when recording)
 
     return RunRecorder(ctx, world)

@@ -20,7 +20,8 @@ strategy, seed, duration, step, every strategy option with its default); with --
 whose summary.json exists with run.partial = false is kept and skipped (whatever code produced
 it: report.md warns when runs of different code fingerprints are mixed). A crashed run is
 recorded as failed with its error and the others go on; --resume retries it. Ctrl-C or SIGTERM
-stops the running runs cleanly (their agents and RSU too) and writes the outputs so far.
+stops the running runs cleanly (each worker has its own session and gets one SIGINT from the
+study; its RSU and agents stop too) and writes the outputs so far.
 
 Study file (see studies/quick.toml for a commented example):
 
@@ -71,13 +72,14 @@ from messages.errors import UserError
 PLAN_VERSION = 1  # part of every run key: bump when the meaning of a resolved config changes
 CI_LEVEL = 0.95  # two-sided confidence level of the aggregate's intervals
 DEGRADATION_PCT = 5.0  # %: "mobility or fuel more than 5 % worse than the ideal run" (issue 7)
-TERM_GRACE_S = 30.0  # s (wall): a terminated run writes its partial results, then SIGKILL
+STOP_GRACE_S = 30.0  # s (wall): a stopped run writes its partial results, then SIGKILL
 POLL_S = 0.2  # s (wall) between checks of the running workers
 
 LINKS = ("uplink", "downlink")
 LINK_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "burst_len")
 CONTROL_KEYS = ("cmd_timeout_s", "fallback", "policy")
-SWEEP_KEYS = (*LINK_KEYS, *(f"{ln}_{k}" for ln in LINKS for k in LINK_KEYS), *CONTROL_KEYS)
+LINK_OPTIONS = tuple(f"{ln}_{k}" for ln in LINKS for k in LINK_KEYS)  # the strategy's per-link option keys
+SWEEP_KEYS = (*LINK_KEYS, *LINK_OPTIONS, *CONTROL_KEYS)
 JITTER_DISTS = ("normal", "uniform", "exponential")
 LOSS_MODELS = ("none", "bernoulli", "gilbert_elliott")
 POLICIES = ("optimal", "fcfs")
@@ -137,11 +139,13 @@ PLOT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_id
 REPORT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_ideal_pct", "gap_violations_controlled", "collisions", "min_time_headway_s",
                   "cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms", "bsm_delivered_ratio",
                   "cmd_delivered_ratio", "fallback_share")
-PARAM_COLUMNS = (*(f"{ln}_{k}" for ln in LINKS for k in LINK_KEYS), *CONTROL_KEYS, "placement", "clock")
+PARAM_COLUMNS = (*LINK_OPTIONS, *CONTROL_KEYS, "placement", "clock")
 SYMMETRIC_COLUMNS = ("latency_ms", "jitter_ms", "loss_rate", "burst_len")  # set when both links agree
-CRITERIA = ("gap", "collision", "mobility", "fuel")
+CRITERIA = ("gap", "collision", "mobility", "fuel")  # the critical-value rule (issue 7)
+EXCESS = ("gap_excess", "collision_excess")  # worse than the ideal run of the same seed (controller aside)
+RELATIVE = (*EXCESS, "mobility", "fuel")  # the rule "beyond what the ideal run already shows"
 CRITERIA_TEXT = {"gap": "Gap_min violated", "collision": "collision", "mobility": "mobility", "fuel": "fuel",
-                 "gap_excess": "more Gap_min violations than ideal"}
+                 "gap_excess": "more Gap_min violations than ideal", "collision_excess": "more collisions than ideal"}
 
 
 # ============================================================================ study file
@@ -441,6 +445,9 @@ def _check_links(opts: dict[str, Any], where: dict[str, str]) -> None:
                                 f"with burst_len {b:g}", g("loss_rate"))
 
 
+_IMPAIRMENT_FIELDS = {"latency_s": "latency_ms", "jitter_s": "jitter_ms"}  # messages.impairment -> study
+
+
 def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str]) -> dict[str, Any]:
     """Resolved options of one run (UserError names the study field that set a bad value)."""
     from .closed_loop import impairment_from_options  # noqa: PLC0415
@@ -454,10 +461,11 @@ def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str]) -> dict[
         if "uplink_latency_ms" in cls.OPTIONS:
             impairment_from_options(opts)
     except UserError as exc:
+        # "--opt cmd_timeout_s" (strategies) or "--opt.uplink.latency_s" (messages.impairment)
         m = re.match(r"--opt[ .](\w+)(?:\.(\w+))?", exc.field)
         key = m.group(1) if m else ""
-        if m and m.group(2):  # --opt.uplink.latency_s -> uplink_latency_ms
-            key = f"{m.group(1)}_{m.group(2).replace('_s', '_ms') if m.group(2) in ('latency_s', 'jitter_s') else m.group(2)}"
+        if m and m.group(2):
+            key = f"{m.group(1)}_{_IMPAIRMENT_FIELDS.get(m.group(2), m.group(2))}"
         raise UserError(where.get(key, f"options.{key}" if key else exc.field), exc.expected, exc.got) from None
     return opts
 
@@ -484,8 +492,8 @@ def plan(study: Study) -> list[RunSpec]:
         key = run_key(study, sc, strategy, seed, opts)
         if key not in runs:
             impaired = strategy in study.impaired
-            ideal = impaired and all(opts[f"{ln}_{k}"] == load_strategy(strategy).OPTIONS[f"{ln}_{k}"][1]
-                                     for ln in LINKS for k in LINK_KEYS)
+            defaults = load_strategy(strategy).OPTIONS
+            ideal = impaired and all(opts[k] == defaults[k][1] for k in LINK_OPTIONS)
             runs[key] = RunSpec(key, sc, strategy, seed, opts, impaired, ideal)
             order.append((seed_i, sc_i, cls_rank, key))
         return runs[key]
@@ -512,7 +520,7 @@ def plan(study: Study) -> list[RunSpec]:
                 _normalize(base)
                 points.append(("", {}, base, dict(study.options_where)))
             for gname, combo, raw, where in points:
-                ideal_raw = {k: v for k, v in raw.items() if not any(k == f"{ln}_{lk}" for ln in LINKS for lk in LINK_KEYS)}
+                ideal_raw = {k: v for k, v in raw.items() if k not in LINK_OPTIONS}
                 ideal = add(s, si, ideal_raw, where, 1)
                 run = add(s, si, raw, where, 2)
                 run.ideal_key = ideal.key
@@ -586,7 +594,8 @@ def _child_env() -> dict[str, str]:
 
 def _write_run_json(study: Study, run: RunSpec, run_dir: Path) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "failed.json").unlink(missing_ok=True)
+    for stale in ("failed.json", "summary.json"):  # of an earlier, unfinished attempt
+        (run_dir / stale).unlink(missing_ok=True)
     (run_dir / "run.json").write_text(json.dumps({
         "key": run.key, "study": study.name, "scenario": run.scenario.to_dict(),
         "scenario_source": run.scenario.source, "strategy": run.strategy, "seed": run.seed,
@@ -617,7 +626,12 @@ def _outcome(child: _Child, run_dir: Path, timeout_s: float = 0.0) -> tuple[str,
         err = f"timeout: still running after run_timeout_s = {timeout_s:g} s; {err}".rstrip("; ")
     if not err:
         rc = child.proc.returncode
-        sig = f" ({signal.Signals(-rc).name})" if rc is not None and rc < 0 and -rc in signal.Signals._value2member_map_ else ""
+        sig = ""
+        if rc is not None and rc < 0:
+            try:
+                sig = f" ({signal.Signals(-rc).name})"
+            except ValueError:
+                pass
         tail = ""
         try:
             lines = [ln for ln in (run_dir / "worker.log").read_text(errors="replace").splitlines() if ln.strip()]
@@ -631,8 +645,9 @@ def _outcome(child: _Child, run_dir: Path, timeout_s: float = 0.0) -> tuple[str,
 
 
 def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resume: bool,
-            progress: bool) -> tuple[dict[str, tuple[str, str]], bool]:
-    """Run what is not finished, `workers` at a time. Returns ({key: (status, error)}, interrupted)."""
+            progress: str = "bar") -> tuple[dict[str, tuple[str, str]], bool]:
+    """Run what is not finished, `workers` at a time. Returns ({key: (status, error)}, interrupted).
+    progress: "bar" (tqdm, one bar for the whole study), "lines" (one line per finished run: logs), "off"."""
     journal = _Journal(out / "journal.jsonl")
     status: dict[str, tuple[str, str]] = {}
     todo: list[RunSpec] = []
@@ -649,18 +664,17 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
     from tqdm import tqdm  # noqa: PLC0415
 
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), unit="run", desc=f"study {study.name}",
-               disable=not progress, dynamic_ncols=True, smoothing=0.0)
+               disable=progress != "bar", dynamic_ncols=True, smoothing=0.0)
     counts = {"ok": len(runs) - len(todo), "failed": 0}
     running: list[_Child] = []
     interrupted = False
-    old = {s: signal.getsignal(s) for s in (signal.SIGTERM,)}
 
     def _on_term(signum, frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, _on_term)
+    old_term = signal.signal(signal.SIGTERM, _on_term)  # SIGTERM stops the study like Ctrl-C
     queue = list(todo)
-    spawning: tuple[RunSpec, Any] | None = None
+    spawning: tuple[RunSpec, Any] | None = None  # a worker being started (Ctrl-C then must not orphan it)
     proc: subprocess.Popen | None = None
     try:
         while queue or running:
@@ -669,9 +683,10 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
                 d = out / "runs" / run.label
                 _write_run_json(study, run, d)
                 log = open(d / "worker.log", "ab")
-                spawning = (run, log)
+                spawning, proc = (run, log), None
                 proc = subprocess.Popen([sys.executable, "-m", "sim_harness.study", "--run-dir", str(d)],
-                                        stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=_child_env())
+                                        stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=_child_env(),
+                                        start_new_session=True)
                 running.append(_Child(run, proc, time.monotonic(), log))
                 spawning = None
                 journal.write("start", run, pid=proc.pid)
@@ -691,14 +706,20 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
                 counts[st] = counts.get(st, 0) + 1
                 journal.write(st, ch.run, wall_s=round(time.monotonic() - ch.t0, 3), rc=ch.proc.returncode,
                               error=err or None)
-                bar.update(1)
                 bar.set_postfix(ok=counts["ok"], failed=counts["failed"], refresh=False)
-                if st == "failed" and not progress:
-                    print(f"study {study.name}: run {ch.run.label} failed: {err}", file=sys.stderr)
+                bar.update(1)
+                if st == "failed":
+                    bar.write(f"study {study.name}: run {ch.run.label} failed: {err}", file=sys.stderr)
+                elif progress == "lines":
+                    print(f"study {study.name}: [{sum(counts.values())}/{len(runs)}] {ch.run.label} {st} "
+                          f"({time.monotonic() - ch.t0:.0f} s)", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         interrupted = True
-        if spawning is not None and proc is not None and all(ch.proc is not proc for ch in running):
-            running.append(_Child(spawning[0], proc, time.monotonic(), spawning[1]))  # Ctrl-C mid-spawn: no orphan
+        if spawning is not None:
+            if proc is not None and all(ch.proc is not proc for ch in running):
+                running.append(_Child(spawning[0], proc, time.monotonic(), spawning[1]))  # no orphan
+            elif proc is None:
+                spawning[1].close()
         for ch in running:
             ch.terminated = "interrupt"
         _stop_all(running)
@@ -709,43 +730,56 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
             status[ch.run.key] = (st, err)
             journal.write("interrupted" if st == "pending" else st, ch.run, error=err or None)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+        signal.signal(signal.SIGTERM, old_term)
         bar.close()
+    for run in runs:  # a run that finished while the study was being stopped is finished
+        if status[run.key][0] == "pending" and _finished(out / "runs" / run.label):
+            status[run.key] = ("ok", "")
     return status, interrupted
 
 
-def _stop(ch: _Child) -> None:
-    """SIGTERM: the run stops cleanly (partial results, every agent stopped); SIGKILL after a grace."""
-    if ch.proc.poll() is None:
+def _interrupt(proc: subprocess.Popen) -> None:
+    """SIGINT, exactly once per worker (it has its own session, so a terminal's Ctrl-C reaches only us):
+    the run stops cleanly (partial results, its RSU and agents stopped); SIGINT arriving while the run
+    is being wound up is ignored by the runner, so a run that was ending still finishes."""
+    if proc.poll() is None:
         try:
-            ch.proc.send_signal(signal.SIGTERM)
+            proc.send_signal(signal.SIGINT)
         except ProcessLookupError:
             pass
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    """SIGKILL the worker's whole process group (its RSU and agents too), then reap it."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        proc.kill()
+    proc.wait()
+
+
+def _stop(ch: _Child) -> None:
+    """Stop one run (timeout) without blocking the study: SIGINT now, SIGKILL after STOP_GRACE_S."""
+    _interrupt(ch.proc)
     threading.Thread(target=_reap_later, args=(ch.proc,), daemon=True).start()
 
 
 def _reap_later(proc: subprocess.Popen) -> None:
     try:
-        proc.wait(timeout=TERM_GRACE_S)
+        proc.wait(timeout=STOP_GRACE_S)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        _kill(proc)
 
 
 def _stop_all(children: list[_Child]) -> None:
     for ch in children:
-        if ch.proc.poll() is None:
-            try:
-                ch.proc.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-    deadline = time.monotonic() + TERM_GRACE_S
+        _interrupt(ch.proc)
+    deadline = time.monotonic() + STOP_GRACE_S
     for ch in children:
         try:
             ch.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            ch.proc.kill()
-            ch.proc.wait()
+            _kill(ch.proc)
 
 
 def _close(ch: _Child) -> None:
@@ -761,13 +795,13 @@ def _close(ch: _Child) -> None:
 
 
 def _lifeline() -> None:
-    """The parent holds our stdin: when it dies (even by SIGKILL) we stop cleanly."""
+    """The parent holds our stdin: when it dies (even by SIGKILL) we stop cleanly, as on Ctrl-C."""
     try:  # the raw fd, not sys.stdin: a daemon thread blocked on a buffered reader aborts interpreter shutdown
         while os.read(0, 65536):
             pass
     except OSError:
         pass
-    os.kill(os.getpid(), signal.SIGTERM)
+    os.kill(os.getpid(), signal.SIGINT)
 
 
 def worker_main(argv: list[str]) -> int:
@@ -776,6 +810,7 @@ def worker_main(argv: list[str]) -> int:
     ap.add_argument("--run-dir", required=True)
     args = ap.parse_args(argv)
     d = Path(args.run_dir)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if our parent ignored SIGINT: it stops us
     threading.Thread(target=_lifeline, daemon=True).start()
     try:
         from .runner import run_scenario  # noqa: PLC0415
@@ -893,8 +928,8 @@ def build_rows(study: Study, runs: list[RunSpec], status: dict[str, tuple[str, s
         mv, fv = row["mobility_vs_ideal_pct"], row["fuel_vs_ideal_pct"]
         row["crit_mobility"] = (mv < -lim) if mv is not None else None
         row["crit_fuel"] = (fv < -lim) if fv is not None else None
-        row["crit_gap_excess"] = (((row["gap_violations_controlled"] or 0) > (ref["gap_violations_controlled"] or 0))
-                                  if ok and ref_ok else None)
+        for c, met in (("gap_excess", "gap_violations_controlled"), ("collision_excess", "collisions")):
+            row[f"crit_{c}"] = ((row[met] or 0) > (ref[met] or 0)) if ok and ref_ok else None
         row["crit_any"] = (any(bool(row[f"crit_{c}"]) for c in CRITERIA) if ok else None)
     return rows
 
@@ -910,7 +945,7 @@ def _schema():
         cols.append((c, b if k == "fallback" else s if k in ("jitter_dist", "loss", "policy", "placement", "clock") else f64))
     cols += [(c, f64) for c in SYMMETRIC_COLUMNS]
     cols += [(c, f64) for c in METRICS]
-    cols += [(f"crit_{c}", b) for c in (*CRITERIA, "gap_excess", "any")]
+    cols += [(f"crit_{c}", b) for c in (*CRITERIA, *EXCESS, "any")]
     return pa.schema(cols)
 
 
@@ -937,7 +972,7 @@ def mean_ci(values, level: float = CI_LEVEL) -> tuple[float, float, float, int]:
     n = 1 gives (x, nan, nan, 1): one seed has no spread to estimate."""
     from scipy import stats  # noqa: PLC0415
 
-    x = np.asarray([v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))], float)
+    x = np.asarray([v for v in values if v is not None], float)
     x = x[np.isfinite(x)]
     n = int(x.size)
     if n == 0:
@@ -958,23 +993,25 @@ def config_label(row: dict) -> str:
     if row.get("uplink_latency_ms") is None:
         return "(no radio link)"
     parts = []
-    for k in ("latency_ms", "jitter_ms", "loss_rate", "burst_len"):
+    for k, name in (("latency_ms", "latency"), ("jitter_ms", "jitter"), ("loss_rate", "loss"), ("burst_len", "burst")):
         up, down = row.get(f"uplink_{k}"), row.get(f"downlink_{k}")
         if up == down:
             if up != LINK_DEFAULTS[k]:
-                parts.append(f"{k.rsplit('_', 1)[0] if k != 'loss_rate' else 'loss'} {_fmt(up, k)}")
+                parts.append(f"{name} {_fmt(up, k)}")
         else:
-            parts.append(f"{k.rsplit('_', 1)[0] if k != 'loss_rate' else 'loss'} up {_fmt(up, k)} / down {_fmt(down, k)}")
+            parts.append(f"{name} up {_fmt(up, k)} / down {_fmt(down, k)}")
     for k in ("jitter_dist", "loss"):
         up, down = row.get(f"uplink_{k}"), row.get(f"downlink_{k}")
         vals = {up, down} - {LINK_DEFAULTS[k]}
         if vals:
             parts.append("/".join(sorted(str(v) for v in {up, down})))
+    if not parts:
+        parts.append("ideal link")
     parts.append(f"timeout {row.get('cmd_timeout_s'):g} s")
     parts.append("fallback " + ("on" if row.get("fallback") else "off"))
     if row.get("policy") not in (None, "optimal"):
         parts.append(f"policy {row['policy']}")
-    return ", ".join(parts) if parts else "ideal"
+    return ", ".join(parts)
 
 
 def _fmt(v, k: str) -> str:
@@ -1037,8 +1074,8 @@ def _crit_schema():
     f64, s = pa.float64(), pa.string()
     cols = [("scenario", s), ("grid", s), ("axis", s), ("strategy", s), ("series", s), ("fixed", s),
             ("fallback", pa.bool_()), ("tested", s),
-            ("tested_max", f64), ("critical", f64), ("trigger", s)]
-    cols += [(f"first_{c}", f64) for c in (*CRITERIA, "gap_excess")] + [("failed_runs", pa.int64())]
+            ("tested_max", f64), ("critical", f64), ("trigger", s), ("critical_vs_ideal", f64), ("trigger_vs_ideal", s)]
+    cols += [(f"first_{c}", f64) for c in (*CRITERIA, *EXCESS)] + [("unfinished_runs", pa.int64())]
     return pa.schema(cols)
 
 
@@ -1085,48 +1122,62 @@ def series_of(study: Study, runs: list[RunSpec], rows: list[dict], axes: tuple[s
     return list(out.values())
 
 
+def mean_change_vs_ideal(point_rows: list[dict], row_of: dict[str, dict], metric: str) -> tuple[float | None, int]:
+    """(100 (mean x - mean x_ideal) / mean x_ideal, seeds) over the seeds where both the run and its ideal
+    run (same strategy, seed and control settings) finished: the means are over the same seed set."""
+    pairs = []
+    for r in point_rows:
+        ref = row_of.get(r["ideal_key"] or "")
+        if r["status"] == "ok" and ref is not None and ref["status"] == "ok" \
+                and r[metric] is not None and ref[metric] is not None:
+            pairs.append((r[metric], ref[metric]))
+    if not pairs:
+        return None, 0
+    x, ref = np.array(pairs, float).T
+    return pct_change(float(x.mean()), float(ref.mean())), len(pairs)
+
+
 def critical_values(study: Study, runs: list[RunSpec], rows: list[dict]) -> list[dict]:
-    """Per series along each latency / jitter / loss / burst axis, the smallest value at which, in any
-    seed, Gap_min is violated under RSU control, a collision occurs, or mobility or mpg is more than
-    degradation_pct worse than the ideal run of the same strategy and seed."""
+    """Per series along each latency / jitter / loss / burst axis (same strategy, fallback setting and
+    other swept keys), the smallest swept value at which any seed violates Gap_min under RSU control or
+    has a collision, or the mean mobility or mean mpg across seeds is more than degradation_pct below
+    the mean of the ideal runs of the same seeds. None: not reached within the sweep."""
+    row_of = {r["key"]: r for r in rows}
+    lim = study.degradation_pct
     res = []
     for s in series_of(study, runs, rows, CRITICAL_AXES):
         xs = sorted(s.points)
-        first: dict[str, float | None] = dict.fromkeys((*CRITERIA, "gap_excess"))
-        detail: dict[float, dict[str, int]] = {}
-        n_ok = {}
+        first: dict[str, float | None] = dict.fromkeys((*CRITERIA, *EXCESS))
+        why: dict[float, dict[str, str]] = {}
         for x in xs:
             ok = [r for r in s.points[x] if r["status"] == "ok"]
-            n_ok[x] = len(ok)
-            detail[x] = {c: sum(bool(r[f"crit_{c}"]) for r in ok) for c in first}
+            hit = {c: sum(bool(r[f"crit_{c}"]) for r in ok) for c in ("gap", "collision", *EXCESS)}
+            txt = {c: f"{CRITERIA_TEXT[c]} ({hit[c]}/{len(ok)} seeds)" for c in hit if hit[c]}
+            for c, met in (("mobility", "mobility_mph"), ("fuel", "fuel_mpg")):
+                chg, n = mean_change_vs_ideal(s.points[x], row_of, met)
+                if chg is not None and chg < -lim:
+                    txt[c] = f"mean {CRITERIA_TEXT[c]} {chg:+.1f} % vs ideal ({n} seeds)"
             for c in first:
-                if first[c] is None and detail[x][c]:
+                if first[c] is None and c in txt:
                     first[c] = x
-        strict = [first[c] for c in CRITERIA if first[c] is not None]
-        crit = min(strict) if strict else None
-        trig = ""
-        if crit is not None:
-            d = detail[crit]
-            parts = []
-            for c in CRITERIA:
-                if d[c]:
-                    txt = CRITERIA_TEXT[c]
-                    if c in ("mobility", "fuel"):
-                        key = "mobility_vs_ideal_pct" if c == "mobility" else "fuel_vs_ideal_pct"
-                        worst = min(r[key] for r in s.points[crit] if r["status"] == "ok" and r[key] is not None)
-                        txt = f"{txt} {worst:+.1f} % vs ideal"
-                    parts.append(f"{txt} ({d[c]}/{n_ok[crit]} seeds)")
-            trig = "; ".join(parts)
-            ideal_rows = [r for r in s.points[crit] if r["ideal"]]
-            if ideal_rows:
-                trig += " -- already with ideal communication"
+            why[x] = txt
+
+        def smallest(criteria):
+            hits = [first[c] for c in criteria if first[c] is not None]
+            x = min(hits) if hits else None
+            return x, ("; ".join(why[x][c] for c in criteria if c in why[x]) if x is not None else "")
+
+        crit, trig = smallest(CRITERIA)
+        if crit is not None and any(r["ideal"] for r in s.points[crit]):
+            trig += " -- already with ideal communication"
+        rel, rel_trig = smallest(RELATIVE)
         res.append({
             "scenario": s.scenario, "grid": s.grid, "axis": s.axis, "strategy": s.strategy, "series": s.label,
             "fixed": ", ".join(f"{k}={_short(v)}" for k, v in s.fixed.items() if k != "fallback"), "fallback": s.fallback,
             "tested": ", ".join(f"{x:g}" for x in xs), "tested_max": xs[-1] if xs else None,
-            "critical": crit, "trigger": trig,
+            "critical": crit, "trigger": trig, "critical_vs_ideal": rel, "trigger_vs_ideal": rel_trig,
             **{f"first_{c}": first[c] for c in first},
-            "failed_runs": sum(1 for x in xs for r in s.points[x] if r["status"] != "ok"),
+            "unfinished_runs": sum(1 for x in xs for r in s.points[x] if r["status"] != "ok"),
         })
     return res
 
@@ -1270,9 +1321,16 @@ def axis_value(axis: str, v: float | None) -> str:
 
 
 def _crit_text(c: dict) -> str:
+    failed = f"; {c['unfinished_runs']} run(s) of this series failed or not run" if c["unfinished_runs"] else ""
     if c["critical"] is None:
-        return f"not reached up to {axis_value(c['axis'], c['tested_max'])} (the largest value tested)"
-    return f"**{axis_value(c['axis'], c['critical'])}** ({c['trigger']})"
+        return f"not reached within the sweep (tested up to {axis_value(c['axis'], c['tested_max'])}{failed})"
+    text = f"**{axis_value(c['axis'], c['critical'])}** ({c['trigger']}{failed})"
+    if c["trigger"].endswith("already with ideal communication"):  # then say what the link itself breaks
+        rel = c.get("critical_vs_ideal")
+        text += ("; beyond what the ideal run already shows: " +
+                 (f"**{axis_value(c['axis'], rel)}** ({c['trigger_vs_ideal']})" if rel is not None
+                  else "not reached within the sweep"))
+    return text
 
 
 def _mixed_code(rows: list[dict]) -> list[str]:
@@ -1311,9 +1369,10 @@ def write_report(study: Study, runs: list[RunSpec], rows: list[dict], aggs: list
         "## Critical latency and loss",
         "",
         f"Critical value: the smallest swept value at which, in any seed, Gap_min is violated under RSU control "
-        f"(`gap_violations_controlled > 0`), a collision occurs, or overall mobility or mpg is more than "
-        f"{study.degradation_pct:g} % worse than the ideal run (same strategy, seed, command timeout and fallback "
-        f"setting; every link ideal).",
+        f"(`gap_violations_controlled > 0`) or a collision occurs, or the mean overall mobility or mean mpg across "
+        f"seeds is more than {study.degradation_pct:g} % below the mean of the ideal runs of the same seeds (same "
+        f"strategy, command timeout and fallback setting; every link ideal). Stated per sweep axis, with fallback "
+        f"and without.",
         "",
     ]
     heads = [c for c in crits if c["axis"] in LATENCY_AXES + LOSS_AXES]
@@ -1327,17 +1386,19 @@ def write_report(study: Study, runs: list[RunSpec], rows: list[dict], aggs: list
     if heads:
         L.append("")
     if crits:
-        L += ["| scenario | sweep | axis | series | tested | critical | Gap_min | collision | mobility | fuel | Gap_min > ideal |",
+        L += ["| scenario | sweep | axis | series | tested | critical | Gap_min | collision | mobility | fuel | beyond ideal |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
         for c in crits:
             g = lambda k: axis_value(c["axis"], c[f"first_{k}"])  # noqa: E731
             tested = ", ".join(axis_value(c["axis"], float(x)) for x in c["tested"].split(", ")) if c["tested"] else ""
             L.append(f"| {c['scenario']} | {c['grid']} | {c['axis']} | {c['series']} | {tested} | "
                      f"{axis_value(c['axis'], c['critical'])} | "
-                     f"{g('gap')} | {g('collision')} | {g('mobility')} | {g('fuel')} | {g('gap_excess')} |")
+                     f"{g('gap')} | {g('collision')} | {g('mobility')} | {g('fuel')} | "
+                     f"{axis_value(c['axis'], c['critical_vs_ideal'])} |")
         L += ["", "Columns after `critical`: the first value at which each criterion alone trips (- = never). "
-              "`Gap_min > ideal` counts violations beyond those of the ideal run: it separates what the link "
-              "breaks from what the controller does anyway.", ""]
+              "`beyond ideal`: the same rule, but counting only Gap_min violations and collisions beyond those of "
+              "the ideal run of the same seed: it separates what the link breaks from what the controller does "
+              "anyway with perfect communication.", ""]
     L += ["## Aggregate (mean ± half-width of the 95 % CI across seeds, Student t)", ""]
     heads_m = ["mobility mph", "mpg", "Δ mobility vs ideal %", "Δ mpg vs ideal %", "Gap_min viol. (ctrl)", "collisions", "min headway s", "cmd age p50 ms",
                "cmd age p99 ms", "AoI p50 ms", "AoI p99 ms", "BSM delivered", "cmd delivered", "fallback share"]
@@ -1347,7 +1408,8 @@ def write_report(study: Study, runs: list[RunSpec], rows: list[dict], aggs: list
                 for m in REPORT_METRICS]
         L.append(f"| {a['scenario']} | {a['strategy']} | {a['config']} | {a['n_seeds']} | " + " | ".join(vals) + " |")
     L += ["", "Seeds differ in their demand, so the spread of absolute mobility and mpg across seeds is wide; the "
-          "Δ columns pair every run with the ideal run of its own seed, which is what the critical values use. "
+          "Δ columns average each run's change vs the ideal run of its own seed; the critical values compare the "
+          "seed mean with the mean of the same seeds' ideal runs. "
           "One seed gives no interval (mean only). `aggregate.csv` has every metric with its CI bounds; "
           "`results.csv` has every run.", ""]
     failed = [r for r in rows if r["status"] == "failed"]
@@ -1412,10 +1474,11 @@ def register(subparsers) -> None:
     p.add_argument("study", metavar="STUDY.toml", help="the study file")
     p.add_argument("--out", default=None, metavar="DIR", help="output directory (default runs/study-NAME)")
     p.add_argument("--workers", default=None, metavar="N",
-                   help="parallel runs (default: the study's workers, else min(2, cores); at most the cores)")
+                   help="parallel runs (default: the study's workers, else 2; never more than the CPU cores)")
     p.add_argument("--resume", action="store_true", help="keep finished runs of DIR and run only the rest")
     p.add_argument("--dry-run", action="store_true", help="print the plan (runs per strategy) and exit")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on a terminal (elsewhere: no line per finished run)")
     p.set_defaults(func=main)
 
 
@@ -1423,7 +1486,8 @@ def main(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     runs = plan(study)
     cores = _cores()
-    workers = study.workers if study.workers is not None else min(2, cores)
+    # an optimal_control run keeps ~1.4 cores busy (harness + SUMO, RSU, agent pool): never more runs than cores
+    workers = min(study.workers or 2, cores)  # a study file written for a bigger machine still runs here
     if args.workers is not None:
         try:
             workers = int(args.workers)
@@ -1431,9 +1495,9 @@ def main(args: argparse.Namespace) -> int:
             workers = 0
         if workers < 1:
             raise UserError("--workers", "an integer >= 1", args.workers)
-    if workers > cores:
-        raise UserError("--workers" if args.workers is not None else "study.workers",
-                        f"at most {cores} (the CPU cores available; each run needs about one)", workers)
+        if workers > cores:
+            raise UserError("--workers", f"at most {cores} (the CPU cores available; each run needs about one)",
+                            workers)
     out = Path(args.out) if args.out else Path("runs") / f"study-{study.name}"
     if args.dry_run:
         per = {}
@@ -1448,7 +1512,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError("--out", "a new or empty directory (pass --resume to continue the study in it)", str(out))
     out.mkdir(parents=True, exist_ok=True)
     _write_plan(study, runs, out)
-    progress = not args.no_progress and sys.stderr.isatty()
+    progress = "off" if args.no_progress else "bar" if sys.stderr.isatty() else "lines"
     t0 = time.monotonic()
     status, interrupted = execute(study, runs, out, workers=workers, resume=args.resume, progress=progress)
     text = write_outputs(study, runs, status, out, wall_s=time.monotonic() - t0, interrupted=interrupted)

@@ -157,6 +157,30 @@ def test_results_agree_with_each_runs_summary(resumed):
     assert len(agg) == 3 and all(a["n_seeds"] == 1 and a["mobility_mph_ci_low"] is None for a in agg)
 
 
+def test_critical_latency_agrees_with_the_summaries(resumed):
+    # oracle: the rule applied to each run's own summary.json (1 seed: the mean is the run)
+    out = resumed["out"]
+    by_lat = {}
+    for d in (out / "runs").iterdir():
+        s = json.loads((d / "summary.json").read_text())
+        if s["run"]["strategy"] == "optimal_control":
+            by_lat[s["v2x"]["impairment"]["downlink"]["latency_s"] * 1000.0] = s
+    ideal = by_lat[0.0]["metrics"]["overall"]
+
+    def trips(s):
+        m, sf = s["metrics"]["overall"], s["safety"]
+        return (sf["gap_violations_controlled"] > 0 or sf["collisions"] > 0
+                or m["mobility_mph"] < 0.95 * ideal["mobility_mph"] or m["fuel_mpg"] < 0.95 * ideal["fuel_mpg"])
+
+    want = next((lat for lat in sorted(by_lat) if trips(by_lat[lat])), None)
+    (c,) = pq.read_table(out / "critical.parquet").to_pylist()
+    assert (c["axis"], c["tested"], c["fallback"]) == ("latency_ms", "0, 200", True)
+    assert c["critical"] == want
+    report = (out / "report.md").read_text()
+    line = next(ln for ln in report.splitlines() if ln.startswith("- **Critical latency with fallback**"))
+    assert ("not reached within the sweep" in line) == (want is None)
+
+
 def test_a_crashed_run_is_recorded_and_the_rest_go_on(tmp_path):
     # optimal_control cannot open its router with a missing Zenoh config file: a real failure inside the run
     study = tmp_path / "crash.toml"
@@ -175,3 +199,20 @@ def test_a_crashed_run_is_recorded_and_the_rest_go_on(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Failed runs" in report and "1 failed" in report
     assert "failed: UserError: zenoh_config" in r.stderr
+
+
+def test_a_run_over_its_timeout_is_stopped_cleanly_and_recorded(tmp_path):
+    study = tmp_path / "slow.toml"
+    study.write_text(TINY.replace("workers = 1\n[options]", "workers = 1\nrun_timeout_s = 2\n[options]", 1)
+                     .replace('strategies = ["no_control", "optimal_control"]', 'strategies = ["optimal_control"]')
+                     .replace("latency_ms = [0, 200]", "latency_ms = [0]"))
+    out = tmp_path / "out"
+    t0 = time.monotonic()
+    r = subprocess.run(_cmd(str(study), "--out", str(out), "--no-progress"), cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 1, r.stderr
+    assert time.monotonic() - t0 < 25  # stopped, not run to its end
+    (row,) = pq.read_table(out / "results.parquet").to_pylist()
+    assert row["status"] == "failed" and row["error"].startswith("timeout: still running after run_timeout_s = 2 s")
+    s = json.loads((out / row["run_dir"] / "summary.json").read_text())  # the run wound up: partial results
+    assert s["run"]["partial"] is True and 0 < s["run"]["simulated_s"] < 30

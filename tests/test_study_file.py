@@ -114,6 +114,12 @@ def test_workers_bounded_by_cores(tmp_path, capsys):
     assert cli.main(["study", str(p), "--workers", str(n + 1), "--dry-run"]) == 2
     assert f"--workers: expected at most {n}" in capsys.readouterr().err
     assert cli.main(["study", str(p), "--workers", "1", "--dry-run"]) == 0
+    capsys.readouterr()
+    # a study file written for a bigger machine still runs here: its workers are capped at the cores
+    big = tmp_path / "big.toml"
+    big.write_text(BASE.replace("[study]", "[study]\nworkers = 64"))
+    assert cli.main(["study", str(big), "--dry-run"]) == 0
+    assert f", {min(64, n)} workers ->" in capsys.readouterr().out
 
 
 def test_out_dir_needs_resume(tmp_path, capsys):
@@ -194,7 +200,13 @@ def test_shipped_studies_parse(tmp_path):
     root = Path(__file__).resolve().parents[1] / "studies"
     quick = parse_study((root / "quick.toml").read_text(), root / "quick.toml")
     full = parse_study((root / "full.toml").read_text(), root / "full.toml")
-    assert quick.duration_s < 1200
+    assert quick.duration_s < 1200 and len(quick.seeds) >= 2
+    oc = [r.options for r in plan(quick) if r.strategy == "optimal_control"]
+    # per direction, both loss models, fallback on and off
+    assert any(o["uplink_latency_ms"] > 0 and o["downlink_latency_ms"] == 0 for o in oc)
+    assert {o["fallback"] for o in oc if o["downlink_latency_ms"] > 0 and o["uplink_latency_ms"] == 0} == {True, False}
+    assert {o["fallback"] for o in oc if o["uplink_loss"] == "bernoulli"} == {True, False}
+    assert any(o["uplink_loss"] == o["downlink_loss"] == "gilbert_elliott" for o in oc)
     assert full.duration_s == 1200 and len(full.seeds) >= 5
     assert [sc.name for sc in full.scenarios] == ["scenario1", "scenario2"]
     lat = {r.options["uplink_latency_ms"] for r in plan(full) if r.strategy == "optimal_control"}

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -73,12 +72,15 @@ latency_ms = [0, 100, 200]
 fallback = [true, false]
 """
 
-# (latency, fallback, seed) -> (mobility, mpg, gap_violations_controlled, collisions); ideal: 60 mph, 30 mpg
+# (latency, fallback, seed) -> (mobility, mpg, gap_violations_controlled, collisions); ideal runs: 60 mph and
+# 30 mpg (seed 1), 50 mph and 25 mpg (seed 2). The rule: Gap_min or a collision in ANY seed; MEAN mobility or
+# mpg across seeds more than 5 % below the mean of the same seeds' ideal runs (here 55 mph, 27.5 mpg).
+IDEAL = {1: (60.0, 30.0), 2: (50.0, 25.0)}
 DESIGN = {
-    (100.0, True, 1): (58.0, 30.0, 0, 0), (100.0, True, 2): (58.0, 29.5, 0, 0),     # -3.3 %: within 5 %
-    (200.0, True, 1): (56.5, 30.0, 0, 0), (200.0, True, 2): (59.0, 28.4, 0, 0),     # -5.8 % mobility, -5.3 % mpg
-    (100.0, False, 1): (60.0, 30.0, 0, 0), (100.0, False, 2): (60.0, 30.0, 1, 0),   # Gap_min at 100 (seed 2)
-    (200.0, False, 1): (59.0, 30.0, 2, 1), (200.0, False, 2): (60.0, 30.0, 0, 0),   # collision at 200
+    (100.0, True, 1): (56.5, 30.0, 0, 0), (100.0, True, 2): (50.0, 25.0, 0, 0),  # seed 1 -5.8 %, mean -3.2 %: no
+    (200.0, True, 1): (57.5, 29.0, 0, 0), (200.0, True, 2): (46.5, 23.0, 0, 0),  # mean -5.5 % mobility, -5.5 % mpg
+    (100.0, False, 1): (60.0, 30.0, 0, 0), (100.0, False, 2): (50.0, 25.0, 1, 0),  # Gap_min at 100 (seed 2)
+    (200.0, False, 1): (59.0, 30.0, 2, 1), (200.0, False, 2): (50.0, 25.0, 0, 0),  # collision at 200
 }
 
 
@@ -95,8 +97,8 @@ def _summary(mob, mpg, gvc, col, *, v2x=True):
     return s
 
 
-@pytest.fixture
-def synthetic(tmp_path):
+def _make(tmp_path, ideal_gap=0):
+    """The synthetic study's plan and rows; ideal_gap: Gap_min violations of seed 2's ideal runs."""
     p = tmp_path / "syn.toml"
     p.write_text(STUDY)
     st = parse_study(STUDY, p)
@@ -109,12 +111,17 @@ def synthetic(tmp_path):
         if r.strategy == "no_control":
             s = _summary(70.0 + r.seed, 31.0, 0, 0, v2x=False)
         elif r.ideal:
-            s = _summary(60.0, 30.0, 0, 0)
+            s = _summary(*IDEAL[r.seed], ideal_gap if r.seed == 2 else 0, 0)
         else:
             s = _summary(*DESIGN[(r.options["uplink_latency_ms"], r.options["fallback"], r.seed)])
         (d / "summary.json").write_text(json.dumps(s))
         status[r.key] = ("ok", "")
     return st, runs, build_rows(st, runs, status, out)
+
+
+@pytest.fixture
+def synthetic(tmp_path):
+    return _make(tmp_path)
 
 
 def test_rows_metrics_and_flags(synthetic):
@@ -124,10 +131,11 @@ def test_rows_metrics_and_flags(synthetic):
     for r in oc:
         assert r["bsm_delivered_ratio"] == 0.75 and r["cmd_delivered_ratio"] == 0.75
         assert r["fallback_share"] == 0.3
-        assert r["mobility_vs_ideal_pct"] == pytest.approx(100 * (r["mobility_mph"] - 60.0) / 60.0)
+        ideal = IDEAL[r["seed"]][0]
+        assert r["mobility_vs_ideal_pct"] == pytest.approx(100 * (r["mobility_mph"] - ideal) / ideal)
     nc = [r for r in rows if r["strategy"] == "no_control"]
     assert all(r["cmd_age_p50_ms"] is None and r["fallback_share"] is None and r["uplink_latency_ms"] is None for r in nc)
-    one = next(r for r in oc if r["latency_ms"] == 200 and r["fallback"] and r["seed"] == 1)
+    one = next(r for r in oc if r["latency_ms"] == 100 and r["fallback"] and r["seed"] == 1)  # this run alone
     assert one["crit_mobility"] and not one["crit_fuel"] and one["crit_any"]
 
 
@@ -137,12 +145,32 @@ def test_critical_values_known_by_construction(synthetic):
     assert set(crit) == {True, False}
     on, off = crit[True], crit[False]
     assert on["axis"] == "latency_ms" and on["tested"] == "0, 100, 200"
+    # brute force from the design table: the first latency whose seed mean is > 5 % below the ideal runs' mean
+    for i, met in ((0, "mobility"), (1, "fuel")):
+        ref = np.mean([IDEAL[sd][i] for sd in (1, 2)])
+        bad = [lat for lat in (100.0, 200.0) if np.mean([DESIGN[(lat, True, sd)][i] for sd in (1, 2)]) < 0.95 * ref]
+        assert on[f"first_{met}"] == bad[0] == 200.0
+    # 100 ms: seed 1 alone is 5.8 % worse, but the mean is not: not critical there
     assert on["critical"] == 200 and on["first_mobility"] == 200 and on["first_fuel"] == 200
     assert on["first_gap"] is None and on["first_collision"] is None
-    assert "mobility -5.8 % vs ideal (1/2 seeds)" in on["trigger"] and "fuel -5.3 % vs ideal (1/2 seeds)" in on["trigger"]
+    assert on["trigger"] == "mean mobility -5.5 % vs ideal (2 seeds); mean fuel -5.5 % vs ideal (2 seeds)"
     assert off["critical"] == 100 and off["first_gap"] == 100 and off["first_collision"] == 200
     assert off["first_gap_excess"] == 100 and off["first_mobility"] is None
     assert off["trigger"] == "Gap_min violated (1/2 seeds)"
+
+
+def test_critical_not_reached_and_failed_seed_dropped(synthetic, tmp_path):
+    st, runs, _ = synthetic
+    # seed 2's run at 200 ms with fallback on failed: the means are over seed 1 alone (-4.2 % mobility, -3.3 % mpg)
+    bad = {r.key for r in runs if r.strategy == "optimal_control" and not r.ideal and r.seed == 2
+           and r.options["uplink_latency_ms"] == 200.0 and r.options["fallback"]}
+    status = {r.key: ("failed", "boom") if r.key in bad else ("ok", "") for r in runs}
+    rows = build_rows(st, runs, status, tmp_path / "out")
+    on = next(c for c in critical_values(st, runs, rows) if c["fallback"])
+    assert on["critical"] is None and on["unfinished_runs"] == 1 and on["trigger"] == ""
+    from sim_harness.study import _crit_text
+
+    assert _crit_text(on) == "not reached within the sweep (tested up to 200 ms; 1 run(s) of this series failed or not run)"
 
 
 def test_aggregate_matches_scipy_per_configuration(synthetic):
@@ -184,3 +212,21 @@ def test_mixed_code_versions_are_reported(synthetic):
     mixed = [{**r, "code": "0ld" if i % 2 else code_fingerprint()} for i, r in enumerate(rows)]
     (line,) = _mixed_code(mixed)
     assert "different code versions" in line and "7 with 0ld" in line and f"current: {code_fingerprint()}" in line
+
+
+def test_critical_at_the_ideal_point_and_beyond_it(tmp_path):
+    # seed 2's ideal runs already violate Gap_min once: the issue's rule trips at 0 ms for both settings
+    st, runs, rows = _make(tmp_path, ideal_gap=1)
+    crit = {c["fallback"]: c for c in critical_values(st, runs, rows)}
+    from sim_harness.study import _crit_text
+
+    for c in crit.values():
+        assert c["critical"] == 0 and c["trigger"] == "Gap_min violated (1/2 seeds) -- already with ideal communication"
+    # beyond the ideal run: fallback on -> the mean mobility/mpg rule at 200 ms; fallback off -> at 100 ms seed 2
+    # has 1 violation like its ideal run (no excess), at 200 ms seed 1 has 2 violations and a collision (excess)
+    on, off = crit[True], crit[False]
+    assert on["critical_vs_ideal"] == 200 and on["trigger_vs_ideal"].startswith("mean mobility -5.5 % vs ideal")
+    assert off["critical_vs_ideal"] == 200 and off["first_gap_excess"] == 200 and off["first_collision_excess"] == 200
+    assert off["trigger_vs_ideal"] == "more Gap_min violations than ideal (1/2 seeds); more collisions than ideal (1/2 seeds)"
+    assert _crit_text(off).startswith("**0 ms** (Gap_min violated (1/2 seeds) -- already with ideal communication); "
+                                      "beyond what the ideal run already shows: **200 ms** (more Gap_min")
