@@ -310,8 +310,29 @@ class Metrics:
             "queue_max_veh": int(q.max()),
             "queue_mean_veh": float(q.mean()),
             "queue_max_m": float(qm.max()),
+            "inflow_by_phase": self.inflow_by_phase(),
         }
         return {"metrics": metrics, "safety": safety, "ramp": ramp_sec}
+
+    def inflow_by_phase(self) -> list[dict]:
+        """Per demand phase (clipped to the simulated time): ramp demand, the regulated rate
+        q_suggested (Scenario.q_suggested) and the achieved inflow = ramp vehicles crossing s = 0
+        (veh/h); achieved_ratio = achieved / min(demand, q_suggested)."""
+        crossed = self.cross_t[(self.origin == ORIGIN_RAMP) & ~np.isnan(self.cross_t)]
+        rows, t0 = [], 0.0
+        for ph in self.sc.phases:
+            t1 = min(t0 + ph.duration_s, self.t)
+            if t1 <= t0:
+                break
+            mid = 0.5 * (t0 + t1)
+            n = int(np.count_nonzero((crossed >= t0) & (crossed < t1)))
+            achieved = n / (t1 - t0) * 3600.0
+            target = min(ph.ramp_pcu_h, self.sc.q_suggested(mid))
+            rows.append({"t0": t0, "t1": t1, "ramp_demand_veh_h": ph.ramp_pcu_h,
+                         "q_suggested_veh_h": self.sc.q_suggested(mid), "achieved_veh_h": achieved,
+                         "achieved_ratio": achieved / target if target > 0 else None})
+            t0 += ph.duration_s
+        return rows
 
     def vehicle_rows(self) -> list[dict]:
         """One row per vehicle that entered the network (vehicles.csv)."""

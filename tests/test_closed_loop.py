@@ -207,3 +207,16 @@ def test_recording_agrees_with_the_trajectories(ideal):
     recs = [json.loads(line) for line in (out / "decisions.jsonl").read_text().splitlines()]
     chosen = [r["chosen"] for r in recs if r["type"] == "decision"]
     assert [d["chosen"] for d in decisions] == [[">".join(c)] for c in chosen]  # recorded as ["a>b>c"]
+
+
+@pytest.mark.slow
+def test_full_scenario1_is_safe_and_inflow_follows_q_suggested(tmp_path):
+    # acceptance 2 on all 1200 s, with the in-process twin (byte-identical to the distributed run, above)
+    from sim_harness.runner import run_scenario
+    from sim_harness.scenario import load_scenario
+
+    s = run_scenario(load_scenario("scenario1"), "optimal_control_inproc", 3, tmp_path, progress=False)
+    assert s["safety"]["collisions"] == 0
+    assert s["safety"]["gap_violations_controlled"] == 0
+    for ph in s["ramp"]["inflow_by_phase"]:
+        assert 0.85 <= ph["achieved_ratio"] <= 1.15, ph

@@ -96,3 +96,26 @@ def test_min_gap_from_truth(run120):
     assert summary["safety"]["min_gap_m"] <= gmin + 1e-6
     assert summary["safety"]["min_gap_m"] >= 0.0
     assert summary["safety"]["collisions"] == 0
+
+
+def _ramp_crossings(out) -> np.ndarray:
+    """First time each ramp vehicle is at s >= 0, read back from the truth file."""
+    t = pq.read_table(out / "trajectories.parquet", columns=["t", "vid", "origin", "s"]).to_pandas()
+    r = t[(t.origin == "ramp") & (t.s >= 0.0)]
+    return r.groupby("vid").t.min().to_numpy()
+
+
+def test_inflow_by_phase_counts_merges_and_the_meter_keeps_its_rate(tmp_path):
+    # ramp_metering releases one car per green at q_suggested: the achieved inflow must follow it
+    sc = load_scenario("scenario1")
+    s = run_scenario(sc, "ramp_metering", 2, tmp_path, progress=False)
+    rows = s["ramp"]["inflow_by_phase"]
+    assert [(r["t0"], r["t1"]) for r in rows] == [(0.0, 600.0), (600.0, 1200.0)]
+    cross = _ramp_crossings(tmp_path)
+    for r, ph in zip(rows, sc.phases, strict=True):
+        n = np.count_nonzero((cross >= r["t0"]) & (cross < r["t1"]))
+        assert r["achieved_veh_h"] == pytest.approx(n * 3600.0 / 600.0)
+        assert r["q_suggested_veh_h"] == pytest.approx(sc.q_suggested(r["t0"] + 300.0))
+        assert r["ramp_demand_veh_h"] == ph.ramp_pcu_h
+        # travel from the meter to the merge shifts a phase's count by at most a vehicle or two
+        assert abs(n - r["q_suggested_veh_h"] * 600.0 / 3600.0) <= 2
