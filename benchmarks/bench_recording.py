@@ -10,15 +10,31 @@ Two loads are recorded with the default Recorder settings:
   20 candidate orders.
 
 Reported: file size (budget: <= 100 MB for a full run) and the time spent inside Recorder
-calls per step (compare with the harness's per-step time, ~2-5 ms; budget: <= 20 %).
-The synthetic world is generated outside the timed region. The last printed line is one
-JSON object, also written to benchmarks/results/bench_recording.json.
+calls per step (this is the writer process's work since the harness records out of process).
+The synthetic world is generated outside the timed region.
+
+Then the wall-time budget end to end (stage `e2e`, issue 6: recording adds <= 20 %):
+`ecoramp run --scenario scenario1 --strategy no_control --duration 300` with and without
+`--no-record`, alternating, `--e2e-reps` times each, in fresh processes. Wall = the process's
+wall time (writer start-up and close included); also summary.json run.wall_s (excludes the
+close) and the CPU time of the run and its writer (getrusage of waited-for children).
+Stage `harness`: the same recorded run in this process, timing RunRecorder.log_step (thread
+CPU time per step: the harness's cost of recording), close() (the wait for the writer) and
+the writer's CPU time.
+The load average is printed: on a shared machine the writer competes for the second core.
+
+The last printed line is one JSON object, also written to
+benchmarks/results/bench_recording.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -176,6 +192,127 @@ def run_load(
     }
 
 
+E2E_ARGS = ("--scenario", "scenario1", "--strategy", "no_control")
+WALL_BUDGET_RATIO = 1.2  # issue 6: recording adds at most 20 % to the run's wall time
+
+
+def _children_cpu_s() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def run_e2e(base: Path, duration_s: float, reps: int) -> dict:
+    """`ecoramp run` with and without --no-record, alternating, in fresh processes."""
+    cmd = [sys.executable, "-m", "sim_harness.cli", "run", *E2E_ARGS, "--duration", f"{duration_s:g}", "--quiet",
+           "--no-progress"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[1]),
+                                                                  os.environ.get("PYTHONPATH")) if p))
+    runs: dict[str, list[dict]] = {"record": [], "no_record": []}
+    load0 = os.getloadavg()
+    for rep in range(reps):
+        for mode in ("record", "no_record"):
+            out = base / f"e2e_{mode}_{rep}"
+            extra = [] if mode == "record" else ["--no-record"]
+            c0, w0 = _children_cpu_s(), time.perf_counter()
+            proc = subprocess.run([*cmd, "--out", str(out), *extra], env=env, capture_output=True, text=True)
+            wall, cpu = time.perf_counter() - w0, _children_cpu_s() - c0
+            if proc.returncode != 0:
+                raise RuntimeError(f"ecoramp run failed ({proc.returncode}): {proc.stderr[-2000:]}")
+            summary = json.loads((out / "summary.json").read_text())
+            rrd = out / "recording.rrd"
+            r = {"wall_s": wall, "summary_wall_s": summary["run"]["wall_s"], "cpu_s": cpu,
+                 "rrd_mb": rrd.stat().st_size / 1e6 if rrd.exists() else 0.0}
+            runs[mode].append(r)
+            print(f"e2e {mode:9s} rep {rep}: {wall:6.2f} s wall, {r['summary_wall_s']:6.2f} s summary run.wall_s, "
+                  f"{cpu:6.2f} s CPU (run + writer), recording {r['rrd_mb']:.1f} MB")
+    keys = ("wall_s", "summary_wall_s", "cpu_s")
+    med = {m: {k: statistics.median(r[k] for r in rs) for k in keys} for m, rs in runs.items()}
+    best = {m: {k: min(r[k] for r in rs) for k in keys} for m, rs in runs.items()}  # least disturbed by load
+    out = {
+        "command": f"ecoramp run {' '.join(E2E_ARGS)} --duration {duration_s:g} [--no-record]",
+        "reps": reps,
+        "runs": runs,
+        "median": med,
+        "min": best,
+        "wall_ratio": med["record"]["wall_s"] / med["no_record"]["wall_s"],
+        "wall_ratio_min": best["record"]["wall_s"] / best["no_record"]["wall_s"],
+        "summary_wall_ratio": med["record"]["summary_wall_s"] / med["no_record"]["summary_wall_s"],
+        "cpu_ratio": med["record"]["cpu_s"] / med["no_record"]["cpu_s"],
+        "loadavg_start": load0,
+        "loadavg_end": os.getloadavg(),
+        "budget_wall_ratio": WALL_BUDGET_RATIO,
+    }
+    out["within_wall_budget"] = out["wall_ratio"] <= WALL_BUDGET_RATIO
+    print(f"e2e: recording costs x{out['wall_ratio']:.3f} process wall time (median of {reps}; budget "
+          f"x{WALL_BUDGET_RATIO}; x{out['wall_ratio_min']:.3f} best of {reps}), x{out['summary_wall_ratio']:.3f} summary "
+          f"run.wall_s, x{out['cpu_ratio']:.3f} CPU; "
+          f"load average {load0[0]:.1f} -> {out['loadavg_end'][0]:.1f} on {os.cpu_count()} cores")
+    return out
+
+
+def run_harness(base: Path, duration_s: float) -> dict:
+    """One recorded run in this process: the harness's own cost of recording, and the writer's
+    CPU time (children's CPU of the recorded run minus that of an unrecorded one: netconvert)."""
+    import sim_harness.run_recording as run_recording  # noqa: PLC0415
+    from sim_harness.runner import run_scenario  # noqa: PLC0415
+    from sim_harness.scenario import load_scenario  # noqa: PLC0415
+
+    acc = {"log_cpu": 0.0, "log_wall": 0.0, "steps": 0, "close_wall": 0.0, "init_wall": 0.0}
+    cls = run_recording.RunRecorder
+    stats: dict = {}
+
+    class Timed(cls):
+        def __init__(self, ctx, world):
+            w = time.perf_counter()
+            super().__init__(ctx, world)
+            acc["init_wall"] += time.perf_counter() - w
+
+        def log_step(self, world, strategy):
+            c, w = time.thread_time(), time.perf_counter()
+            super().log_step(world, strategy)
+            acc["log_cpu"] += time.thread_time() - c
+            acc["log_wall"] += time.perf_counter() - w
+            acc["steps"] += 1
+
+        def close(self):
+            w = time.perf_counter()
+            try:
+                super().close()
+            finally:
+                acc["close_wall"] += time.perf_counter() - w
+                stats.update(self.stats)
+
+    sc = load_scenario(E2E_ARGS[1]).with_duration(duration_s)
+    c0 = _children_cpu_s()
+    run_scenario(sc, E2E_ARGS[3], 1, base / "harness_norec", duration_s=duration_s, record=False, progress=False)
+    other_cpu = _children_cpu_s() - c0  # netconvert
+    run_recording.RunRecorder = Timed
+    c0 = _children_cpu_s()
+    try:
+        summary = run_scenario(sc, E2E_ARGS[3], 1, base / "harness", duration_s=duration_s, record=True, progress=False)
+    finally:
+        run_recording.RunRecorder = cls
+    writer_cpu = _children_cpu_s() - c0 - other_cpu
+    n = max(acc["steps"], 1)
+    out = {
+        "steps": acc["steps"],
+        "log_step_cpu_us": acc["log_cpu"] / n * 1e6,
+        "log_step_wall_us": acc["log_wall"] / n * 1e6,
+        "init_ms": acc["init_wall"] * 1e3,
+        "close_wait_s": acc["close_wall"],
+        "run_wall_s": summary["run"]["wall_s"],
+        "run_us_per_step": summary["run"]["wall_s"] / n * 1e6,
+        "writer": stats,
+        "writer_cpu_s": writer_cpu,
+    }
+    print(f"harness: RunRecorder.log_step {out['log_step_cpu_us']:.1f} us CPU/step ({out['log_step_wall_us']:.1f} us wall) "
+          f"vs {out['run_us_per_step']:.0f} us/step for the whole step; start {out['init_ms']:.1f} ms, close waits "
+          f"{out['close_wait_s']:.2f} s; writer: start-up {stats.get('startup_s', float('nan')):.2f} s, "
+          f"replay {stats.get('replay_s', float('nan')):.2f} s, close {stats.get('close_s', float('nan')):.2f} s, "
+          f"{writer_cpu:.2f} s CPU in all (on the second core when one is free)")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=12000, help="simulation steps (Scenario 1: 12000)")
@@ -185,7 +322,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flush-every-steps", type=int, default=None, help="Recorder flush_every_steps")
     ap.add_argument("--series-every-steps", type=int, default=None, help="Recorder series_every_steps")
     ap.add_argument("--series-flush-steps", type=int, default=None, help="Recorder series_flush_steps")
+    ap.add_argument("--stages", default="truth,closed_loop,harness,e2e",
+                    help="comma-separated subset of truth, closed_loop, harness, e2e")
+    ap.add_argument("--e2e-duration", type=float, default=300.0, help="simulated seconds of the end-to-end runs")
+    ap.add_argument("--e2e-reps", type=int, default=3, help="repetitions per mode (alternating)")
     args = ap.parse_args(argv)
+    stages = [x.strip() for x in args.stages.split(",") if x.strip()]
+    unknown = set(stages) - {"truth", "closed_loop", "harness", "e2e"}
+    if unknown:
+        ap.error(f"--stages: unknown {sorted(unknown)}")
     kwargs: dict = {}
     if args.flush_every_steps is not None:
         kwargs["flush_every_steps"] = args.flush_every_steps
@@ -198,6 +343,8 @@ def main(argv: list[str] | None = None) -> int:
         base = args.keep or Path(tmp)
         base.mkdir(parents=True, exist_ok=True)
         for name, closed in (("truth", False), ("closed_loop", True)):
+            if name not in stages:
+                continue
             r = run_load(base / f"{name}.rrd", args.steps, args.vehicles, closed, args.seed, kwargs)
             full_run_mb = r["size_mb"] * 12000 / args.steps
             print(
@@ -207,8 +354,14 @@ def main(argv: list[str] | None = None) -> int:
                 f"{r['vehicles_total']} vehicles, {r['messages']} V2X messages, {r['flushes']} flushes"
             )
             out[name] = {**r, "size_mb_per_12000_steps": full_run_mb}
+        if "harness" in stages:
+            out["harness"] = run_harness(base, args.e2e_duration)
+        if "e2e" in stages:
+            out["e2e"] = run_e2e(base, args.e2e_duration, args.e2e_reps)
     out["budget_size_mb"] = 100.0
-    out["within_size_budget"] = all(out[n]["size_mb_per_12000_steps"] <= 100.0 for n in ("truth", "closed_loop"))
+    sized = [n for n in ("truth", "closed_loop") if n in out]
+    if sized:
+        out["within_size_budget"] = all(out[n]["size_mb_per_12000_steps"] <= 100.0 for n in sized)
     res_dir = Path(__file__).resolve().parent / "results"
     res_dir.mkdir(parents=True, exist_ok=True)
     line = json.dumps(out, sort_keys=True)
