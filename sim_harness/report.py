@@ -187,7 +187,9 @@ def scenario_section(name: str, duration_s: float, runs: list[Run], paper: dict)
         rs = [r for r in runs if r.strategy == strategy and r.policy == policy]
         if not rs:
             continue
-        pref = ref.get(strategy, {}) if policy in ("", "optimal") and strategy in PAPER_KEYS else {}
+        # the in-process twin runs the same controllers (its trajectories equal the distributed run's)
+        paper_key = "optimal_control" if strategy == "optimal_control_inproc" else strategy
+        pref = ref.get(paper_key, {}) if policy in ("", "optimal") and paper_key in PAPER_KEYS else {}
         means[label] = {}
         for i, (g, gl) in enumerate(GROUPS):
             mob, fuel = _stat(rs, g, "mobility_mph"), _stat(rs, g, "fuel_mpg")
