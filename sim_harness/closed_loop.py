@@ -362,7 +362,12 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._pub_sense.put(vid, sense_message(k, t, states[vid]))
 
     def _await(self, what: str, pred, world, driven: list[str], k: int) -> None:
-        if self.inbox.wait(pred, PHASE_TIMEOUT_S):
+        done = self.inbox.wait(pred, PHASE_TIMEOUT_S)
+        with self.inbox.cv:  # an agent whose token vanished mid-phase: its vehicle goes back to SUMO
+            lost = sorted(set(self.inbox.lost) & self.driven)
+        for vid in lost:
+            self._orphan(world, vid, "lost")
+        if done:
             return
         with self.inbox.cv:  # agents that did not answer are dead to us
             have = self.inbox.acks if what == "sense" else self.inbox.actions
@@ -375,8 +380,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         ib = self.inbox
         # 1. sensing -> BSMs
         self._sense(world, k, t, states, driven)
-        self._await("sense", lambda: all(_answered(ib.acks.get(v), k) or v not in self.driven for v in driven),
-                    world, driven, k)
+        self._await("sense", lambda: all(_answered(ib.acks.get(v), k) or v not in self.driven or v in ib.lost
+                                         for v in driven), world, driven, k)
         driven = sorted(self.driven)
         with ib.cv:
             for v in driven:
@@ -400,8 +405,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.counters["rsu_down_steps"] += 1
         # 3. agents act
         self._pub_tick.put(Tick(step=k, sim_time=t, phase="act", expect=expect_cmd))
-        self._await("act", lambda: all(_answered(ib.actions.get(v), k) or v not in self.driven for v in driven),
-                    world, driven, k)
+        self._await("act", lambda: all(_answered(ib.actions.get(v), k) or v not in self.driven or v in ib.lost
+                                       for v in driven), world, driven, k)
         with ib.cv:
             acts = {v: ib.actions[v] for v in sorted(self.driven) if _answered(ib.actions.get(v), k)}
         self._apply(world, acts)
