@@ -139,8 +139,8 @@ class Decision:
     predicted_t: np.ndarray  # (K+1,) s, relative to t
     predicted_s: dict[str, np.ndarray]  # vid -> (K+1,) m
     predicted_v: dict[str, np.ndarray]  # vid -> (K+1,) m/s
-    score_ml: tuple[float, ...] = ()  # per order, what the choice minimised (merge_order.search); () = fuel_ml
-    chosen_score_ml: float = float("nan")
+    score_ml: tuple[float, ...]  # per order, what the choice minimised (merge_order.search)
+    chosen_score_ml: float
 
 
 @dataclass(frozen=True)

@@ -142,17 +142,13 @@ class SearchResult:
     patterns: list[str]
     orders: list[tuple[str, ...]]
     fuel_ml: np.ndarray  # per pattern, eq. 8 fuel over the horizon, mL
+    score_ml: np.ndarray  # per pattern, what the choice minimises: fuel_ml (+ progress_penalty)
     chosen: int
     policy: str
     lead: bool
     elapsed_s: float
     cache_hit: bool
     allowed: np.ndarray | None = None  # per pattern: may be chosen (None: all)
-    score_ml: np.ndarray | None = None  # per pattern, what the choice minimises: fuel_ml + progress_penalty
-
-    def __post_init__(self) -> None:
-        if self.score_ml is None:
-            self.score_ml = self.fuel_ml
 
     @property
     def order(self) -> tuple[str, ...]:

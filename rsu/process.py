@@ -372,8 +372,7 @@ def _quantile(xs: list[float], q: float) -> float | None:
 
 def ranked_orders(ev: Decision) -> list[int]:
     """Indices of the decision's best CANDIDATES_MAX orders, by the score the choice minimised."""
-    score = ev.score_ml or ev.fuel_ml
-    return sorted(range(len(ev.orders)), key=lambda i: (score[i], i))[:CANDIDATES_MAX]
+    return sorted(range(len(ev.orders)), key=lambda i: (ev.score_ml[i], i))[:CANDIDATES_MAX]
 
 
 def event_record(ev: object) -> dict:
@@ -401,7 +400,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="host the router here, e.g. tcp/127.0.0.1:7447")
+    g.add_argument("--listen", action="append", metavar="ENDPOINT", help="host the router here, e.g. tcp/127.0.0.1:PORT")
     g.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an existing router")
     p.add_argument("--site", default=keys.DEFAULT_SITE, help=f"site name (default {keys.DEFAULT_SITE})")
     p.add_argument("--config", help="JSON or TOML file: control, demand, impairment, clock, seed")
