@@ -577,7 +577,7 @@ def rig_run(a: argparse.Namespace, tmp: Path, traj: Path, window: tuple[float, f
     processes replaying a lockstep run's recorded states, with the observer and ping/pong attached."""
     from messages import keys
     from messages.session import Router, open_session
-    from sim_harness.closed_loop import rsu_config
+    from sim_harness.closed_loop import rsu_config, stop_process
     from sim_harness.scenario import load_scenario
     from sim_harness.strategies import RunContext
 
@@ -626,13 +626,7 @@ def rig_run(a: argparse.Namespace, tmp: Path, traj: Path, window: tuple[float, f
                     f.p.kill()
                     f.p.wait()
             if rsu is not None:
-                assert rsu.stdin is not None
-                rsu.stdin.close()
-                try:
-                    rsu.wait(timeout=30.0)
-                except subprocess.TimeoutExpired:
-                    rsu.kill()
-                    rsu.wait()
+                stop_process(rsu, grace_s=30.0)  # it writes rsu_stats.json on its way out
             log.close()
             res = {k: h.finish() for k, h in helpers.items()}
             tok.undeclare()
@@ -871,11 +865,7 @@ def _print(res: dict) -> None:
         print(f"\nrealtime (pooled, speed 1), sim window {L['window_sim_s']}: {L['periods']} periods, agents per period "
               f"min {ap['min']} p50 {ap['p50']} max {ap['max']}; {L['commands']} commands "
               f"({L['commands_unmatched']} unmatched); overruns {rt['realtime_overruns']}")
-        print(f"{'latency ms':22} {'n':>6} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8}")
-        for k in ("loop_ms", "reaction_ms", "send_to_cmd_ms", "raw_rtt_ms"):
-            d = L.get(k, {"n": 0})
-            if d["n"]:
-                print(f"{k:22} {d['n']:6d} {d['p50']:8.3f} {d['p90']:8.3f} {d['p99']:8.3f} {d['max']:8.3f}")
+        _print_latency(L)
     rig = res.get("rig")
     if rig:
         L = rig["latency"]
@@ -884,12 +874,16 @@ def _print(res: dict) -> None:
               f"{L['window_sim_s']}: vehicles per period min {ap['min']} p50 {ap['p50']} max {ap['max']}; "
               f"{L['commands']} commands ({L['commands_unmatched']} unmatched); RSU CPU {rig['rsu_cpu_s']} s, "
               f"search ms mean/max {rig['control']['search_ms_mean']}/{rig['control']['search_ms_max']}")
-        print(f"{'latency ms':22} {'n':>6} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8}")
-        for k in ("loop_ms", "reaction_ms", "send_to_cmd_ms", "raw_rtt_ms"):
-            d = L.get(k, {"n": 0})
-            if d["n"]:
-                print(f"{k:22} {d['n']:6d} {d['p50']:8.3f} {d['p90']:8.3f} {d['p99']:8.3f} {d['max']:8.3f}")
+        _print_latency(L)
     print("goals: " + ", ".join(f"{k} {'OK' if v else 'MISSED'}" for k, v in res["meets_goal"].items()))
+
+
+def _print_latency(L: dict) -> None:
+    print(f"{'latency ms':22} {'n':>6} {'p50':>8} {'p90':>8} {'p99':>8} {'max':>8}")
+    for k in ("loop_ms", "reaction_ms", "send_to_cmd_ms", "raw_rtt_ms"):
+        d = L.get(k, {"n": 0})
+        if d["n"]:
+            print(f"{k:22} {d['n']:6d} {d['p50']:8.3f} {d['p90']:8.3f} {d['p99']:8.3f} {d['max']:8.3f}")
 
 
 def _helper_main(argv: list[str]) -> None:

@@ -508,7 +508,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         if getattr(self, "spawner", None) is not None:
             self.spawner.close()
         if getattr(self, "rsu", None) is not None:
-            _stop_process(self.rsu)
+            stop_process(self.rsu)
             self._rsu_log.close()
         for sub in getattr(self, "_subs", []):
             sub.close()
@@ -542,14 +542,15 @@ def _clamp(x: float, lo: float, hi: float) -> float:
     return min(max(x, lo), hi)
 
 
-def _stop_process(p: subprocess.Popen) -> None:
+def stop_process(p: subprocess.Popen, grace_s: float = 5.0) -> None:
+    """Close a child's stdin lifeline and wait `grace_s` for it to finish; then SIGTERM, then SIGKILL."""
     try:
         if p.stdin and not p.stdin.closed:
             p.stdin.close()
     except OSError:
         pass
     try:
-        p.wait(timeout=5.0)
+        p.wait(timeout=grace_s)
     except subprocess.TimeoutExpired:
         p.send_signal(signal.SIGTERM)
         try:
