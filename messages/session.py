@@ -36,7 +36,7 @@ OPEN_RETRIES = 5  # router opens on a fresh free port when another process took 
 
 
 def free_port(host: str = LOOPBACK) -> int:
-    """A TCP port that is free on `host` right now (the OS picks it; never a fixed 7447)."""
+    """A TCP port that is free on `host` right now (the OS picks it; never Zenoh's fixed default port)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
@@ -57,7 +57,7 @@ def _one_line(exc: BaseException) -> str:
 
 def _endpoints(field: str, value: object) -> list[str]:
     if isinstance(value, str) or not isinstance(value, Sequence) or not all(isinstance(e, str) and e for e in value):
-        raise UserError(field, "a list of Zenoh endpoints like tcp/127.0.0.1:7447", value)
+        raise UserError(field, "a list of Zenoh endpoints like tcp/127.0.0.1:PORT", value)
     return list(value)
 
 
@@ -110,7 +110,7 @@ def zenoh_config(
             try:
                 cfg.insert_json5(f"{field}/endpoints", json.dumps(eps))
             except zenoh.ZError as exc:
-                raise UserError(field, "Zenoh endpoints like tcp/127.0.0.1:7447", f"{eps}: {_one_line(exc)}") from None
+                raise UserError(field, "Zenoh endpoints like tcp/127.0.0.1:PORT", f"{eps}: {_one_line(exc)}") from None
     return cfg
 
 

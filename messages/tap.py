@@ -47,15 +47,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         ),
         epilog=(
             "examples:\n"
-            "  ecoramp bus tap --connect tcp/127.0.0.1:7447\n"
-            "  ecoramp bus tap --connect tcp/127.0.0.1:7447 --site sr91 --key 'ecoramp/sr91/v2x/bsm/*' --count 10\n"
+            "  ecoramp bus tap --connect tcp/127.0.0.1:PORT\n"
+            "  ecoramp bus tap --connect tcp/127.0.0.1:PORT --site sr91 --key 'ecoramp/sr91/v2x/bsm/*' --count 10\n"
+            "PORT: the site router's port (summary.json run.router of a run, or the RSU's --listen)\n"
             "key scheme: ecoramp/<site>/{v2x/bsm/<vid>, v2x/cmd/<vid>, rsu/group, rsu/plan, sim/sense/<vid>,\n"
             "            sim/action/<vid>, clock/tick, clock/ack/<sender>, alive/...}"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tap.add_argument("--connect", required=True, action="append", metavar="ENDPOINT",
-                     help="router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
+                     help="router endpoint, e.g. tcp/127.0.0.1:PORT (repeatable)")
     tap.add_argument("--site", default=keys.DEFAULT_SITE, help=f"site id (default {keys.DEFAULT_SITE})")
     tap.add_argument("--key", metavar="KEYEXPR", help="key expression to tap (default ecoramp/<site>/**)")
     tap.add_argument("--count", type=int, metavar="N", help="stop after N lines (messages and rejects)")

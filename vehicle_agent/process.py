@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--vid", help="vehicle id (as in the simulator)")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:PORT")
     p.add_argument("--site", help=f"site name in the key expressions (default {keys.DEFAULT_SITE})")
     p.add_argument("--seed", type=int, help="run seed (impairment draws, temporary id)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode (default lockstep)")
@@ -69,7 +69,7 @@ def _cli(args: argparse.Namespace) -> int:
         if v is not None:
             conf[k] = v
     if not conf["connect"] and not conf["zenoh_config"]:
-        raise UserError("--connect", "the RSU router endpoint, e.g. tcp/127.0.0.1:7447")
+        raise UserError("--connect", "the RSU router endpoint, e.g. tcp/127.0.0.1:PORT")
     if args.pool is None and not args.vid:
         raise UserError("--vid", "the vehicle id this agent drives")
     keys.check_id(conf["site"], "site")
