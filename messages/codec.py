@@ -6,7 +6,8 @@ foreign or future schema version, or an unknown type tag, is reported as such (`
 `unknown_type`) before any field error, since a different version may have different fields.
 
 Payload limits (bytes, checked on encode and decode): 8 KiB per message, except GroupAnnounce
-16 KiB, PlanAnnounce 32 KiB and Tick 128 KiB (its `expect` map has one entry per sender).
+16 KiB, PlanAnnounce 32 KiB, Tick 128 KiB (its `expect` map has one entry per sender), and the
+pool batches of up to 1024 agents: SenseBatch 512 KiB, ActionBatch 192 KiB, AckBatch 160 KiB.
 """
 
 from __future__ import annotations
@@ -26,10 +27,13 @@ from messages.schema import (
     SCHEMA_VERSION,
     TAGS,
     AccelCommand,
+    AckBatch,
+    ActionBatch,
     Bsm,
     GroupAnnounce,
     Message,
     PlanAnnounce,
+    SenseBatch,
     Tick,
     _decoding,
     tag_of,
@@ -39,7 +43,10 @@ __all__ = ["CodecError", "RejectCounter", "decode", "decode_as", "encode", "payl
 
 KIB = 1024  # bytes
 DEFAULT_LIMIT = 8 * KIB  # bytes
-PAYLOAD_LIMITS: dict[type, int] = {GroupAnnounce: 16 * KIB, PlanAnnounce: 32 * KIB, Tick: 128 * KIB}
+PAYLOAD_LIMITS: dict[type, int] = {
+    GroupAnnounce: 16 * KIB, PlanAnnounce: 32 * KIB, Tick: 128 * KIB,
+    SenseBatch: 512 * KIB, ActionBatch: 192 * KIB, AckBatch: 160 * KIB,
+}
 MAX_PAYLOAD = max(PAYLOAD_LIMITS.values())  # bytes; anything larger is rejected before parsing
 
 _LIMIT = {cls: PAYLOAD_LIMITS.get(cls, DEFAULT_LIMIT) for cls in MESSAGE_TYPES}

@@ -10,12 +10,16 @@ Root `ecoramp/<site>`; one chunk per plane, then the kind, then the id where the
 | `ecoramp/<site>/rsu/plan`               | `PlanAnnounce`   | RSU -> all                  |
 | `ecoramp/<site>/sim/sense/<vid>`        | `Sense`          | harness -> agent            |
 | `ecoramp/<site>/sim/action/<vid>`       | `Action`         | agent -> harness            |
+| `ecoramp/<site>/sim/senses/<worker>`    | `SenseBatch`     | harness -> pool worker      |
+| `ecoramp/<site>/sim/actions/<worker>`   | `ActionBatch`    | pool worker -> harness      |
 | `ecoramp/<site>/clock/tick`             | `Tick`           | harness -> all              |
-| `ecoramp/<site>/clock/ack/<sender>`     | `Ack`            | any -> harness              |
+| `ecoramp/<site>/clock/ack/<sender>`     | `Ack` (`AckBatch`) | any -> harness            |
 | `ecoramp/<site>/alive/agent/<vid>`      | liveliness token | agent                       |
 | `ecoramp/<site>/alive/rsu`              | liveliness token | RSU                         |
 | `ecoramp/<site>/alive/harness`          | liveliness token | harness                     |
 
+Lockstep in pooled placement batches the simulator's plumbing per pool worker (`sim/senses`,
+`sim/actions`, and an `AckBatch` on the worker's ack key); V2X stays one key per vehicle.
 One key per vehicle lets a router's access-control rules confine a vehicle to its own keys.
 Sites and ids are single chunks: 1..64 characters without `* $ # ? /`, whitespace or control
 characters, and not starting with `@` (`schema.ID_PATTERN`).
@@ -42,6 +46,8 @@ _SCHEME: dict[str, tuple[str, bool, type | None]] = {
     "plan": ("rsu/plan", False, TAGS["plan"]),
     "sense": ("sim/sense", True, TAGS["sense"]),
     "action": ("sim/action", True, TAGS["action"]),
+    "senses": ("sim/senses", True, TAGS["senses"]),
+    "actions": ("sim/actions", True, TAGS["actions"]),
     "tick": ("clock/tick", False, TAGS["tick"]),
     "ack": ("clock/ack", True, TAGS["ack"]),
     "alive_agent": ("alive/agent", True, None),
@@ -71,7 +77,8 @@ def _key(kind: str, site: str, ident: str | None = None) -> str:
     check_id(site, "site")
     if not has_id:
         return f"{ROOT}/{site}/{path}"
-    return f"{ROOT}/{site}/{path}/{check_id(ident, 'sender' if kind == 'ack' else 'vid')}"
+    field = {"ack": "sender", "senses": "worker", "actions": "worker"}.get(kind, "vid")
+    return f"{ROOT}/{site}/{path}/{check_id(ident, field)}"
 
 
 def bsm(site: str, vid: str) -> str:
@@ -92,6 +99,16 @@ def sense(site: str, vid: str) -> str:
 def action(site: str, vid: str) -> str:
     """`ecoramp/<site>/sim/action/<vid>`: the action one agent applies."""
     return _key("action", site, vid)
+
+
+def senses(site: str, worker: str) -> str:
+    """`ecoramp/<site>/sim/senses/<worker>`: the sensing batch of one pool worker's agents."""
+    return _key("senses", site, worker)
+
+
+def actions(site: str, worker: str) -> str:
+    """`ecoramp/<site>/sim/actions/<worker>`: the action batch of one pool worker's agents."""
+    return _key("actions", site, worker)
 
 
 def tick(site: str) -> str:
@@ -151,6 +168,11 @@ def all_sense(site: str) -> str:
 def all_action(site: str) -> str:
     """`ecoramp/<site>/sim/action/*`."""
     return _all("action", site)
+
+
+def all_actions(site: str) -> str:
+    """`ecoramp/<site>/sim/actions/*`."""
+    return _all("actions", site)
 
 
 def all_ack(site: str) -> str:

@@ -268,6 +268,57 @@ class Action(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, ta
             raise CodecError("cmd_seq", "invalid", "expected the followed command's seq (>= 0) when mode is 'commanded'")
 
 
+BATCH_MAX = 1024  # agents in one pool worker's batch
+
+
+class SenseBatch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="senses"):
+    """Lockstep, pooled placement: the Sense of every agent one pool worker hosts, harness -> that worker.
+
+    Only the simulator's plumbing is batched (one message per worker and step instead of one per
+    agent); each agent still publishes its own BSMs and receives its own commands on its own keys.
+    worker: the pool worker's id; senses: <= 1024, vids unique, every one of this step.
+    """
+
+    step: Step
+    sim_time: SimTime
+    worker: Id
+    senses: Annotated[list[Sense], Meta(max_length=BATCH_MAX)]
+
+    def _check(self) -> None:
+        _unique("senses", [x.vid for x in self.senses])
+        _same_step("senses", self.step, self.senses)
+
+
+class AckBatch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="acks"):
+    """Lockstep, pooled placement: the sense-phase `Ack` of every agent of one worker's batch,
+    pool worker -> harness. acks: <= 1024, senders unique, every one of this step and phase."""
+
+    step: Step
+    phase: Literal["sense", "decide", "act"]
+    worker: Id
+    acks: Annotated[list[Ack], Meta(max_length=BATCH_MAX)]
+
+    def _check(self) -> None:
+        _unique("acks", [x.sender for x in self.acks])
+        _same_step("acks", self.step, self.acks)
+        for i, a in enumerate(self.acks):
+            if a.phase != self.phase:
+                raise CodecError(f"acks[{i}].phase", "invalid", f"expected {self.phase!r} (the batch's phase), got {a.phase!r}")
+
+
+class ActionBatch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="actions"):
+    """Lockstep, pooled placement: the `Action` of every agent of one worker's batch, pool worker ->
+    harness. actions: <= 1024, vids unique, every one of this step."""
+
+    step: Step
+    worker: Id
+    actions: Annotated[list[Action], Meta(max_length=BATCH_MAX)]
+
+    def _check(self) -> None:
+        _unique("actions", [x.vid for x in self.actions])
+        _same_step("actions", self.step, self.actions)
+
+
 class GroupAnnounce(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="group"):
     """A merging group formed by the RSU, RSU -> all.
 
@@ -333,6 +384,12 @@ class PlanAnnounce(_Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
                 )
 
 
+def _same_step(name: str, step: int, items: list) -> None:
+    for i, x in enumerate(items):
+        if x.step != step:
+            raise CodecError(f"{name}[{i}].step", "invalid", f"expected {step} (the batch's step), got {x.step}")
+
+
 def _unique(name: str, ids: list[str]) -> None:
     if len(set(ids)) != len(ids):
         seen: set[str] = set()
@@ -340,8 +397,10 @@ def _unique(name: str, ids: list[str]) -> None:
         raise CodecError(name, "invalid", f"duplicate vehicle id {dup!r}")
 
 
-MESSAGE_TYPES: tuple[type[_Message], ...] = (Bsm, AccelCommand, Tick, Sense, Ack, Action, GroupAnnounce, PlanAnnounce)
-Message = Union[Bsm, AccelCommand, Tick, Sense, Ack, Action, GroupAnnounce, PlanAnnounce]
+MESSAGE_TYPES: tuple[type[_Message], ...] = (
+    Bsm, AccelCommand, Tick, Sense, Ack, Action, SenseBatch, AckBatch, ActionBatch, GroupAnnounce, PlanAnnounce
+)
+Message = Union[Bsm, AccelCommand, Tick, Sense, Ack, Action, SenseBatch, AckBatch, ActionBatch, GroupAnnounce, PlanAnnounce]
 TAGS: dict[str, type[_Message]] = {cls.__struct_config__.tag: cls for cls in MESSAGE_TYPES}  # type: ignore[misc]
 
 

@@ -35,8 +35,11 @@ _CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionC
 
 def _key_id(msg: Any) -> str | None:
     """The id a message claims, to compare with its key's id chunk."""
-    ident = getattr(msg, "vid", None)
-    return ident if ident is not None else getattr(msg, "sender", None)
+    for field in ("vid", "sender", "worker"):
+        ident = getattr(msg, field, None)
+        if ident is not None:
+            return ident
+    return None
 
 
 class Publisher:

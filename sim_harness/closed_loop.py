@@ -11,6 +11,7 @@ Lockstep step k (deterministic: nothing depends on when a message happens to arr
   2. Tick(decide, expect=BSM seqs)      -> RSU's Tick(act, expect=command seqs)
   3. Tick(act, expect=command seqs)     -> Action(k) from every agent
   4. apply the actions, simulationStep.
+Pooled lockstep carries steps 1 and 3 in one SenseBatch / AckBatch / ActionBatch per pool worker.
 Realtime: Sense(k) to every agent, sleep to the step's wall deadline, apply the latest action of
 each agent (agents and RSU run on their own timers), simulationStep.
 """
@@ -37,7 +38,7 @@ from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, link_models
-from messages.schema import AccelCommand, Ack, Action, Sense, Tick
+from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
 from messages.session import Router, open_session
 from messages.transport import Publisher, PublisherPool, Subscriber
 
@@ -217,8 +218,13 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             Subscriber(s, keys.all_action(self.site), self._on_action, expect=Action, rejects=self.rejects),
         ]
         self._alive = s.liveliness().declare_subscriber(keys.all_alive(self.site), self._on_alive, history=True)
+        self._subs.append(Subscriber(s, keys.all_actions(self.site), self._on_actions, expect=ActionBatch,
+                                     rejects=self.rejects))
         self._pub_tick = Publisher(s, keys.tick(self.site))
         self._pub_sense = PublisherPool(s, lambda vid: keys.sense(self.site, vid))
+        self._pub_senses = PublisherPool(s, lambda worker: keys.senses(self.site, worker))
+        # pooled lockstep: sensing, acks and actions go one batch per pool worker (see PoolDriver)
+        self.batched = self.lockstep and o["placement"] == "pooled"
         self._token = s.liveliness().declare_token(keys.alive_harness(self.site))
 
         common = {"site": self.site, "seed": run.seed, "clock": o["clock"], "epoch": self.epoch,
@@ -259,12 +265,15 @@ class OptimalControlStrategy(AgentDriven, Strategy):
 
     # --- Zenoh callbacks ----------------------------------------------------------------------
     def _on_ack(self, key: str, msg) -> None:
-        if not isinstance(msg, (Ack, Tick)):
+        if not isinstance(msg, (Ack, AckBatch, Tick)):
             self.rejects.add("unexpected_type")
             return
         with self.inbox.cv:
             if isinstance(msg, Tick):  # the RSU's answer to decide: Tick(act, command seqs)
                 self.inbox.rsu_reply = msg
+            elif isinstance(msg, AckBatch):
+                for a in msg.acks:
+                    self.inbox.acks[a.sender] = a
             else:
                 self.inbox.acks[msg.sender] = msg
             self.inbox.cv.notify_all()
@@ -272,6 +281,12 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     def _on_action(self, _key: str, act: Action) -> None:
         with self.inbox.cv:
             self.inbox.actions[act.vid] = act
+            self.inbox.cv.notify_all()
+
+    def _on_actions(self, _key: str, batch: ActionBatch) -> None:
+        with self.inbox.cv:
+            for act in batch.actions:
+                self.inbox.actions[act.vid] = act
             self.inbox.cv.notify_all()
 
     def _on_cmd_seen(self, _key: str, cmd: AccelCommand) -> None:
@@ -358,8 +373,15 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.spawner.stop(vid)
 
     def _sense(self, world, k: int, t: float, states: dict, driven: list[str]) -> None:
+        if not self.batched:
+            for vid in driven:
+                self._pub_sense.put(vid, sense_message(k, t, states[vid]))
+            return
+        by_worker: dict[str, list[Sense]] = defaultdict(list)
         for vid in driven:
-            self._pub_sense.put(vid, sense_message(k, t, states[vid]))
+            by_worker[self.spawner.worker_of(vid)].append(sense_message(k, t, states[vid]))
+        for w in sorted(by_worker):
+            self._pub_senses.put(w, SenseBatch(step=k, sim_time=t, worker=w, senses=by_worker[w]))
 
     def _await(self, what: str, pred, world, driven: list[str], k: int) -> None:
         done = self.inbox.wait(pred, PHASE_TIMEOUT_S)
@@ -517,6 +539,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._token.undeclare()
             self._pub_tick.close()
             self._pub_sense.close()
+            self._pub_senses.close()
             self._session_cm.__exit__(None, None, None)
         if getattr(self, "router", None) is not None:
             self.router.close()

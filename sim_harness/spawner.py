@@ -1,7 +1,7 @@
 """Spawning vehicle agents: one OS process per CAV (`process`) or many per worker (`pooled`).
 
-Both placements run the same `vehicle_agent.node.AgentNode`; each agent has its own Zenoh session,
-identity and keys. A child's stdin is its lifeline: the harness holds the write end, so when the
+Both placements run the same `vehicle_agent.node.AgentNode`; each agent has its own identity, keys
+and liveliness token (a pool worker's agents share its Zenoh session). A child's stdin is its lifeline: the harness holds the write end, so when the
 harness dies (even by SIGKILL) the pipe closes and the child shuts down -- no orphans, no held ports.
 Children are started with `subprocess` (fork+exec), never a bare fork: a forked Zenoh process hangs.
 `pool_cmd` replaces the local interpreter for pool workers, e.g. `ssh hostB /opt/ecoramp/.venv/bin/ecoramp
@@ -52,9 +52,11 @@ class AgentSpawner:
         self.spawned = 0
         self._log = open(self.log_dir / "agents.log", "ab")
         self._base = list(pool_cmd) if pool_cmd else [sys.executable, "-m", "vehicle_agent.process"]
+        self.worker_names: list[str] = []
         if placement == "pooled":
             for i in range(max(1, workers)):
-                self._workers.append(self._popen(["--pool", f"w{i}"]))
+                self.worker_names.append(f"w{i}")
+                self._workers.append(self._popen(["--pool", self.worker_names[-1]]))
 
     def _popen(self, extra: list[str]) -> subprocess.Popen:
         cmd = [*self._base, "--config-json", json.dumps(self.agent_args), "--lifeline"]
@@ -78,6 +80,11 @@ class AgentSpawner:
         w = loads.index(min(loads))
         self._where[vid] = w
         self._send(self._workers[w], f"spawn {vid}")
+
+    def worker_of(self, vid: str) -> str | None:
+        """The pool worker hosting an agent (pooled), else None."""
+        w = self._where.get(vid)
+        return None if w is None else self.worker_names[w]
 
     def stop(self, vid: str) -> None:
         if self.placement == "process":

@@ -144,6 +144,19 @@ def test_ctrl_c_stops_every_process_and_frees_the_port(tmp_path):
     assert log.exists()
 
 
+def test_pooled_placement_gives_byte_identical_trajectories(ideal, tmp_path):
+    """Acceptance 4 in CI: a second lockstep run, same seed, the other placement (pool workers with
+    batched plumbing instead of one process per agent): the same trajectories.parquet, byte for byte."""
+    out, s = ideal
+    p = run(tmp_path, 60.0, "placement=pooled")
+    assert p["run"]["placement"] == "pooled" and p["run"]["agents_spawned"] == s["run"]["agents_spawned"]
+    assert (tmp_path / "trajectories.parquet").read_bytes() == (out / "trajectories.parquet").read_bytes()
+    for k in ("bsm_sent", "bsm_delivered", "cmd_sent", "cmd_delivered"):
+        assert p["v2x"][k] == s["v2x"][k] > 0, k
+    assert p["v2x"]["rejected"] == {"harness": {}, "rsu": {}, "agents": 0}
+    assert p["control"]["decisions"] == s["control"]["decisions"]
+
+
 @pytest.mark.slow
 def test_lockstep_is_deterministic_across_runs(tmp_path):
     a = tmp_path / "a"

@@ -16,13 +16,16 @@ from messages import codec
 from messages.codec import CodecError, RejectCounter, decode, decode_as, encode
 from messages.schema import (
     Ack,
+    AckBatch,
     AccelCommand,
     Action,
+    ActionBatch,
     Bsm,
     CandidateScore,
     GroupAnnounce,
     PlanAnnounce,
     Sense,
+    SenseBatch,
     Tick,
 )
 
@@ -398,6 +401,28 @@ def test_largest_constructible_messages_fit_their_limits():
     assert decode(encode(group)) == group
     with pytest.raises(CodecError) as info:
         Tick(step=0, sim_time=0, phase="act", expect={vid(i): 0 for i in range(1025)})
+    assert info.value.reason == "length"
+
+
+def test_largest_pool_batches_fit_their_limits():
+    big = 2**63 - 1
+    vid = lambda i: f"{i:05d}" + "v" * 59  # 64-character ids
+    sense = dict(step=big, sim_time=1e7, x=-1e7 + 0.1, y=1e7 - 0.1, s=-1e6 + 0.1, edge="e" * 128, lane=255,
+                 origin="ramp", speed=163.7, accel=-19.9, heading=359.9, length=40.9, width=10.2,
+                 leader_gap=9999.9, leader_speed=163.7, expect_cmd_seq=big)
+    senses = SenseBatch(step=big, sim_time=1e7, worker=vid(0), senses=[Sense(vid=vid(i), **sense) for i in range(1024)])
+    acks = AckBatch(step=big, phase="sense", worker=vid(0),
+                    acks=[Ack(step=big, phase="sense", sender=vid(i), seq=big, n=big) for i in range(1024)])
+    actions = ActionBatch(step=big, worker=vid(0), actions=[
+        Action(step=big, vid=vid(i), accel=-19.9, mode="autonomous", cmd_seq=big, cmd_age_s=1e7 - 0.1) for i in range(1024)
+    ])
+    for batch in (senses, acks, actions):
+        data = encode(batch)
+        assert codec.payload_limit(type(batch)) * 0.75 < len(data) <= codec.payload_limit(type(batch))
+        assert decode(data) == batch
+    with pytest.raises(CodecError) as info:
+        ActionBatch(step=0, worker="w0", actions=[Action(step=0, vid=vid(i), accel=0.0, mode="autonomous",
+                                                         cmd_seq=-1, cmd_age_s=-1.0) for i in range(1025)])
     assert info.value.reason == "length"
 
 

@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parent.parent
 PROC_TIMEOUT_S = 60.0  # s (wall) for a process to come up or answer
 RANDOM_PAYLOADS = 12  # seeded random payloads per key kind
 RANDOM_LEN = 64  # bytes
-OVERSIZE_BYTES = 200 * 1024  # above every payload limit (the largest, Tick's, is 128 KiB)
+OVERSIZE_BYTES = 600 * 1024  # above every payload limit (the largest, SenseBatch's, is 512 KiB)
 OVER_LIMIT_BYTES = 9 * 1024  # above the 8 KiB limit of BSM, AccelCommand and Sense
 NEVER_USED = b"\xc1"  # the one byte the MessagePack spec never assigns: always malformed
 
@@ -182,6 +182,7 @@ class Wire:
         self._subs = [
             session.declare_subscriber(f"{ROOT}/clock/ack/*", self._on),
             session.declare_subscriber(f"{ROOT}/sim/action/*", self._on),
+            session.declare_subscriber(f"{ROOT}/sim/actions/*", self._on),
             session.declare_subscriber(f"{ROOT}/v2x/bsm/*", self._on),
             session.liveliness().declare_subscriber(f"{ROOT}/alive/**", self._on_alive, history=True),
         ]
@@ -388,6 +389,76 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
     assert st["rejected"] == sum(expected.values()) > 100
     assert st["downlink"]["received"] == st["downlink"]["delivered"] == 1  # only the one valid command
     assert st["uplink"]["sent"] == 3 and st["missing_cmds"] == 0
+
+
+def senses_garbage(worker: str, vid: str, rng: random.Random) -> list[tuple[bytes, str]]:
+    good = {"t": "senses", "v": 1, "step": 0, "sim_time": 0.0, "worker": worker, "senses": [sense_map(vid, 0, 0.0)]}
+    return [
+        (pack(good)[:-1], "malformed"),
+        (pack(sense_map(vid, 0, 0.0)), "unexpected_type"),  # a lone Sense on the batch key
+        (pack({**good, "worker": "w9"}), "key_mismatch"),
+        (pack({**good, "senses": [sense_map(vid, 0, 0.0, speed=float("nan"))]}), "nonfinite"),
+        (pack({**good, "senses": [sense_map(vid, 0, 0.0)] * 2}), "invalid"),  # the same vehicle twice
+        (pack({**good, "senses": [sense_map(vid, 1, 0.1)]}), "invalid"),  # another step inside the batch
+        (pack({**good, "senses": {"a": 1}}), "type"),
+        (pack(_without(good, "senses")), "missing_field"),
+    ] + random_payloads(rng, 4)
+
+
+@pytest.mark.timeout(180)
+def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wire, tmp_path):
+    """Pooled lockstep: one SenseBatch in, one AckBatch and one ActionBatch out per step, while each
+    agent keeps its own BSM and command keys; garbage on the batch key is counted by the worker."""
+    rng = random.Random(9)
+    worker, vids = "w0", ["m000042", "r000007"]
+    stats_file = tmp_path / "agent_stats.jsonl"
+    log = tmp_path / "pool.log"
+    conf = json.dumps({"connect": [wire.endpoint], "stats_file": str(stats_file)})
+    pool = _start(["vehicle_agent.process", "--config-json", conf, "--pool", worker, "--lifeline"], log)
+    senses_key = f"{ROOT}/sim/senses/{worker}"
+    expected: Counter = Counter()
+    try:
+        for vid in vids:
+            pool.stdin.write(f"spawn {vid}\n".encode())
+            pool.stdin.flush()
+            _alive(pool, wire, f"{ROOT}/alive/agent/{vid}", log)
+        for step in range(3):
+            t = round(0.1 * step, 1)
+            expected += wire.put_all(senses_key, senses_garbage(worker, vids[0], rng))
+            expected += wire.put_all(f"{ROOT}/clock/tick", tick_garbage())
+            batch = {"t": "senses", "v": 1, "step": step, "sim_time": t, "worker": worker,
+                     "senses": [sense_map(v, step, t) for v in vids]}
+            wire.put(senses_key, pack(batch))
+            acks = wire.wait_reply(f"{ROOT}/clock/ack/{worker}", lambda m, k=step: m.get("step") == k)
+            assert acks["t"] == "acks" and acks["phase"] == "sense" and acks["worker"] == worker
+            assert [(a["sender"], a["seq"], a["n"]) for a in acks["acks"]] == [(v, step, 1) for v in vids]
+            for v in vids:  # each agent on its own V2X key
+                bsm = wire.wait_reply(f"{ROOT}/v2x/bsm/{v}", lambda m, k=step: m.get("seq") == k)
+                assert bsm["vid"] == v and bsm["sim_time"] == t
+            expect = {}
+            if step == 0:  # a command to the first agent only
+                wire.put(f"{ROOT}/v2x/cmd/{vids[0]}", pack(cmd_map(vids[0], 0, accel=-1.0, t=t)))
+                expect = {vids[0]: 0}
+            wire.put(f"{ROOT}/clock/tick", pack(tick_map(step, t, "act", expect)))
+            acts = wire.wait_reply(f"{ROOT}/sim/actions/{worker}", lambda m, k=step: m.get("step") == k)
+            assert acts["t"] == "actions" and [a["vid"] for a in acts["actions"]] == vids
+            first, second = acts["actions"]
+            assert first["mode"] == "commanded" and first["cmd_seq"] == 0 and first["accel"] == -1.0
+            assert second["mode"] != "commanded" and second["cmd_seq"] == -1
+            assert pool.poll() is None
+        time.sleep(0.5)
+        assert _finish(pool) == 0, log.read_text()[-2000:]
+    finally:
+        if pool.poll() is None:
+            pool.kill()
+            pool.wait()
+    lines = {x.get("vid", x.get("pool")): x for x in map(json.loads, stats_file.read_text().splitlines())}
+    assert set(lines) == {*vids, worker}
+    assert lines[worker]["rejected_by_reason"] == dict(expected)
+    assert lines[worker]["rejected"] == sum(expected.values()) > 30
+    for v in vids:
+        assert lines[v]["uplink"]["sent"] == 3 and lines[v]["rejected"] == 0
+    assert lines[vids[0]]["downlink"]["delivered"] == 1 and lines[vids[1]]["downlink"]["received"] == 0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -7,7 +7,8 @@ publishes `sim/action/<vid>` and `clock/ack/<vid>`, and holds the liveliness tok
 
 Lockstep, per step k: Sense(k) -> publish the BSM if due, Ack(sense, seq). Tick(act, expect) ->
 wait until the expected command seq has physically arrived, deliver what the downlink model says
-is due at t_k, decide, publish Action(k). Realtime: every Sense is a control period: BSM if due,
+is due at t_k, decide, publish Action(k). In a pool worker (lockstep) the `PoolDriver` carries
+Sense, Ack and Action for all the worker's agents in one batch each. Realtime: every Sense is a control period: BSM if due,
 deliver due commands, decide, Action -- the harness applies whatever action it has at its step.
 """
 
@@ -22,7 +23,7 @@ import zenoh
 from messages import j2735, keys
 from messages.codec import RejectCounter
 from messages.impairment import LinkCounters, LinkModel
-from messages.schema import Ack, AccelCommand, Action, Sense, Tick
+from messages.schema import Ack, AccelCommand, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
 from messages.transport import ImpairedSubscriber, Publisher, Subscriber
 from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_of
 
@@ -33,7 +34,8 @@ REALTIME_POLL_S = 0.002  # s (wall); realtime: how often a waiting command is lo
 
 class AgentNode:
     """The agent shell. `clock_mode` is "lockstep" or "realtime" (then the downlink delay runs on
-    the wall clock from receipt)."""
+    the wall clock from receipt). `pooled` (lockstep only): no thread and no sense/tick/ack/action
+    keys of its own; its pool worker's `PoolDriver` calls `sense_step` and `act_step`."""
 
     def __init__(
         self,
@@ -44,6 +46,7 @@ class AgentNode:
         seed: int = 0,
         clock_mode: str = "lockstep",
         clock=None,
+        pooled: bool = False,
     ):
         self.site, self.vid, self.cfg = site, cfg.vid, cfg
         self.core = AgentCore(cfg)
@@ -59,20 +62,28 @@ class AgentNode:
         self._temp_id = j2735.temp_id(cfg.vid, seed)
         self.closed = threading.Event()
 
+        # pooled lockstep: the worker's PoolDriver hands this agent its Sense and Tick in batches
+        self.pooled = pooled and self.lockstep
         s, vid = session, self.vid
         self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink)
-        self._pub_ack = Publisher(s, keys.ack(site, vid))
-        self._pub_act = Publisher(s, keys.action(site, vid))
         self.cmds: ImpairedSubscriber[AccelCommand] = ImpairedSubscriber(
             s, keys.cmd(site, vid), downlink, expect=AccelCommand, clock="sim" if self.lockstep else "wall",
             rejects=self.rejects,
         )
-        self._subs = [self.cmds, Subscriber(s, keys.sense(site, vid), self._on, expect=Sense, rejects=self.rejects)]
-        if self.lockstep:
-            self._subs.append(Subscriber(s, keys.tick(site), self._on_tick, expect=Tick, rejects=self.rejects))
+        self._subs: list = [self.cmds]
+        self._pubs = [self._pub_bsm]
+        self._worker: threading.Thread | None = None
+        if not self.pooled:
+            self._pub_ack = Publisher(s, keys.ack(site, vid))
+            self._pub_act = Publisher(s, keys.action(site, vid))
+            self._pubs += [self._pub_ack, self._pub_act]
+            self._subs.append(Subscriber(s, keys.sense(site, vid), self._on, expect=Sense, rejects=self.rejects))
+            if self.lockstep:
+                self._subs.append(Subscriber(s, keys.tick(site), self._on_tick, expect=Tick, rejects=self.rejects))
         self._token = s.liveliness().declare_token(keys.alive_agent(site, vid))
-        self._worker = threading.Thread(target=self._run, name=f"agent-{vid}", daemon=True)
-        self._worker.start()
+        if not self.pooled:
+            self._worker = threading.Thread(target=self._run, name=f"agent-{vid}", daemon=True)
+            self._worker.start()
 
     # --- Zenoh callbacks hand over to the agent's own thread, in arrival order ------------------
     def _on(self, _key: str, msg) -> None:
@@ -101,34 +112,51 @@ class AgentNode:
                 self._handle_act(ev)
 
     def _handle_sense(self, sense: Sense) -> None:
-        self._sense = sense
-        t = sense.sim_time
-        sent_bsm = 0
-        if self.core.bsm_due(t):
-            self._publish_bsm(sense)
-            sent_bsm = 1
         if self.lockstep:
-            self._pub_ack.put(Ack(step=sense.step, phase="sense", sender=self.vid, seq=self._bsm_seq, n=sent_bsm))
-        else:
-            self._act(sense.step, None)
+            self._pub_ack.put(self.sense_step(sense))
+            return
+        self._sense = sense
+        if self.core.bsm_due(sense.sim_time):
+            self._publish_bsm(sense)
+        self._act(sense.step, None)
 
     def _handle_act(self, tick: Tick) -> None:
+        act = self.act_step(tick)
+        if act is not None:
+            self._pub_act.put(act)
+
+    # --- lockstep phases (called on the agent's thread, or by its pool worker's driver) ---------
+    def sense_step(self, sense: Sense) -> Ack:
+        """Phase 1: take the step's sensing, publish the BSM if one is due; the Ack says which."""
+        self._sense = sense
+        sent_bsm = 0
+        if self.core.bsm_due(sense.sim_time):
+            self._publish_bsm(sense)
+            sent_bsm = 1
+        return Ack(step=sense.step, phase="sense", sender=self.vid, seq=self._bsm_seq, n=sent_bsm)
+
+    def act_step(self, tick: Tick) -> Action | None:
+        """Phase 3: wait for the command the RSU says it sent, take what the downlink delivers by
+        t_k, decide. None before the first Sense."""
         expected = tick.expect.get(self.vid, -1)
         if expected >= 0 and not self.cmds.wait_for({self.vid: expected}, LOCKSTEP_WAIT_S):
             self.missing_cmds += 1
-        self._act(tick.step, tick.sim_time + TIME_EPS)
+        return self._decide(tick.step, tick.sim_time + TIME_EPS)
 
     def _act(self, step: int, now: float | None) -> None:
-        """Apply what is due (`now`: sim time in lockstep; None: the wall clock) and report it."""
+        act = self._decide(step, now)
+        if act is not None:
+            self._pub_act.put(act)
+
+    def _decide(self, step: int, now: float | None) -> Action | None:
+        """Apply what is due (`now`: sim time in lockstep; None: the wall clock)."""
         sense = self._sense
         if sense is None:
-            return
+            return None
         for cmd in self.cmds.pop_due(now):
             self.core.on_command(cmd)
         d = self.core.decide(sensing_of(sense), None if self.lockstep else self.clock.now())
-        self._pub_act.put(
-            Action(step=step, vid=self.vid, accel=d.accel, mode=d.mode, cmd_seq=d.cmd_seq, cmd_age_s=d.cmd_age_s)
-        )
+        return Action(step=step, vid=self.vid, accel=d.accel, mode=d.mode, cmd_seq=d.cmd_seq, cmd_age_s=d.cmd_age_s)
 
     def _publish_bsm(self, s: Sense) -> None:
         self._bsm_seq += 1
@@ -153,10 +181,78 @@ class AgentNode:
         if self.closed.is_set():
             return
         self.closed.set()
-        self._events.put(None)
-        self._worker.join(timeout=2.0)
+        if self._worker is not None:
+            self._events.put(None)
+            self._worker.join(timeout=2.0)
         for sub in self._subs:
             sub.close()
         self._token.undeclare()
-        for pub in (self._pub_bsm, self._pub_ack, self._pub_act):
+        for pub in self._pubs:
+            pub.close()
+
+
+class PoolDriver:
+    """Lockstep in a pool worker: one `SenseBatch` in, one `AckBatch` and one `ActionBatch` out per
+    step, for all the worker's agents, handled one agent after the other on one thread.
+
+    Per-agent Sense/Ack/Action messages and threads cost a Zenoh put, a callback and a thread
+    wake-up each (x3 per agent and step, on 2 cores); the batch does the same work in one. The V2X
+    side is untouched: each agent publishes its own BSMs and receives its own commands.
+    `nodes`/`lock`: the worker's agents by vid (the worker adds and removes them under `lock`).
+    """
+
+    def __init__(self, session: zenoh.Session, site: str, worker: str, nodes: dict[str, AgentNode],
+                 lock: threading.Lock):
+        self.worker, self._nodes, self._lock = worker, nodes, lock
+        self.rejects = RejectCounter()
+        self._events: queue.SimpleQueue = queue.SimpleQueue()
+        self._batch: SenseBatch | None = None
+        self._pub_ack = Publisher(session, keys.ack(site, worker))
+        self._pub_act = Publisher(session, keys.actions(site, worker))
+        self._subs = [
+            Subscriber(session, keys.senses(site, worker), lambda _k, m: self._events.put(m), expect=SenseBatch,
+                       rejects=self.rejects),
+            Subscriber(session, keys.tick(site), self._on_tick, expect=Tick, rejects=self.rejects),
+        ]
+        self._thread = threading.Thread(target=self._run, name=f"pool-{worker}", daemon=True)
+        self._thread.start()
+
+    def _on_tick(self, _key: str, tick: Tick) -> None:
+        if tick.phase == "act":
+            self._events.put(tick)
+
+    def _run(self) -> None:
+        while (ev := self._events.get()) is not None:
+            with self._lock:  # an agent is not stopped half-way through a phase
+                if isinstance(ev, SenseBatch):
+                    self._sense(ev)
+                else:
+                    self._act(ev)
+
+    def _sense(self, batch: SenseBatch) -> None:
+        self._batch = batch
+        acks = [node.sense_step(s) for s in batch.senses if (node := self._nodes.get(s.vid)) is not None]
+        self._pub_ack.put(AckBatch(step=batch.step, phase="sense", worker=self.worker, acks=acks))
+
+    def _act(self, tick: Tick) -> None:
+        batch = self._batch
+        if batch is None or batch.step != tick.step:
+            return  # no agent of this worker sensed this step
+        acts = []
+        for s in batch.senses:
+            node = self._nodes.get(s.vid)
+            act = node.act_step(tick) if node is not None else None
+            if act is not None:
+                acts.append(act)
+        self._pub_act.put(ActionBatch(step=tick.step, worker=self.worker, actions=acts))
+
+    def stats(self) -> dict:
+        return {"pool": self.worker, "rejected": self.rejects.total, "rejected_by_reason": self.rejects.as_dict()}
+
+    def close(self) -> None:
+        self._events.put(None)
+        self._thread.join(timeout=LOCKSTEP_WAIT_S + 2.0)
+        for sub in self._subs:
+            sub.close()
+        for pub in (self._pub_ack, self._pub_act):
             pub.close()

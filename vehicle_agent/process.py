@@ -80,7 +80,7 @@ def _cli(args: argparse.Namespace) -> int:
 
 def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     from vehicle_agent.core import CMD_TIMEOUT_S, AgentConfig
-    from vehicle_agent.node import AgentNode
+    from vehicle_agent.node import AgentNode, PoolDriver
 
     spec = ImpairmentSpec.from_dict(conf.get("impairment"))
     _, downlink_model = link_models(spec, int(conf["seed"]))
@@ -93,7 +93,10 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     lock = threading.Lock()
     connect = conf["connect"] if isinstance(conf["connect"], list) or conf["connect"] is None else [conf["connect"]]
 
+    pooled = pool is not None and conf["clock"] == "lockstep"  # batched lockstep plumbing (PoolDriver)
+
     with open_session("client", connect, None, conf["zenoh_config"]) as session:
+        driver = PoolDriver(session, conf["site"], pool, nodes, lock) if pooled else None
 
         def start(vid: str) -> None:
             cfg = AgentConfig(
@@ -101,10 +104,9 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
                 cmd_timeout_s=conf["cmd_timeout_s"] or CMD_TIMEOUT_S,
                 fallback=bool(conf["fallback"]),
             )
-            node = AgentNode(session, conf["site"], cfg, downlink, seed=int(conf["seed"]), clock_mode=conf["clock"],
-                             clock=wall)
-            with lock:
-                nodes[vid] = node
+            with lock:  # registered before the harness can see its liveliness token and batch it
+                nodes[vid] = AgentNode(session, conf["site"], cfg, downlink, seed=int(conf["seed"]),
+                                       clock_mode=conf["clock"], clock=wall, pooled=pooled)
 
         def finish(vid: str) -> None:
             with lock:
@@ -120,6 +122,9 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
         while not stop.wait(0.5):
             if os.getppid() == 1 and lifeline:  # orphaned: the harness died without closing our stdin
                 break
+        if driver is not None:  # first: no phase may run on an agent being closed
+            driver.close()
+            _report(conf.get("stats_file"), driver.stats())
         for vid in list(nodes):
             finish(vid)
     return 0

@@ -45,6 +45,14 @@ SENSE = {"t": "sense", "v": 1, "step": 6123, "sim_time": 612.3, "vid": "ramp.3",
 ACK = {"t": "ack", "v": 1, "step": 6123, "phase": "act", "sender": "rsu", "seq": 40, "n": 3}
 ACTION = {"t": "action", "v": 1, "step": 6123, "vid": "ramp.3", "accel": -1.25, "mode": "commanded",
           "cmd_seq": 88, "cmd_age_s": 0.1}
+SENSES = {"t": "senses", "v": 1, "step": 6123, "sim_time": 612.3, "worker": "w0",
+          "senses": [SENSE, {**SENSE, "vid": "main.12", "origin": "main", "edge": "main_in", "lane": 0,
+                             "leader_gap": -1.0, "leader_speed": 0.0, "expect_cmd_seq": -1}]}
+ACKS = {"t": "acks", "v": 1, "step": 6123, "phase": "sense", "worker": "w0",
+        "acks": [{**ACK, "phase": "sense", "sender": "ramp.3", "seq": 6123, "n": 1},
+                 {**ACK, "phase": "sense", "sender": "main.12", "seq": 6122, "n": 0}]}
+ACTIONS = {"t": "actions", "v": 1, "step": 6123, "worker": "w0",
+           "actions": [ACTION, {**ACTION, "vid": "main.12", "mode": "autonomous", "cmd_seq": -1, "cmd_age_s": -1.0}]}
 GROUP = {"t": "group", "v": 1, "group_id": 41, "sim_time": 610.0, "leader": "ramp.3",
          "mainline": ["main.12", "main.13"], "ramp": ["ramp.3"], "l_main": 500.0}
 PLAN = {"t": "plan", "v": 1, "group_id": 41, "sim_time": 610.0, "order": ["main.12", "ramp.3", "main.13"],
@@ -68,6 +76,10 @@ VALID: dict[str, tuple[str, dict[str, Any]]] = {
     "ack": ("RSU finished the act phase", ACK),
     "action_commanded": ("agent follows command 88", ACTION),
     "action_fallback": ("agent falls back, no command", {**ACTION, "mode": "fallback", "cmd_seq": -1, "cmd_age_s": -1.0, "accel": 0.8}),
+    "senses": ("pooled lockstep: the sensing of a worker's two agents in one message", SENSES),
+    "senses_empty": ("a sensing batch with no agent", {**SENSES, "senses": []}),
+    "acks": ("pooled lockstep: the sense-phase acks of a worker's two agents", ACKS),
+    "actions": ("pooled lockstep: the actions of a worker's two agents", ACTIONS),
     "group": ("a merging group: two mainline vehicles, one ramp vehicle", GROUP),
     "plan": ("the chosen merge order with three scored candidates", PLAN),
 }
@@ -91,6 +103,16 @@ INVALID: dict[str, tuple[str, Any, str, str]] = {
     "bad_cmd_accel": ("command accel beyond 10 m/s^2", {**CMD, "accel": -12.0}, "accel", "range"),
     "bad_plan_pattern": ("candidate pattern shorter than the order", {**PLAN, "candidates": [{"pattern": "MR", "fuel_ml": 1.0, "feasible": True}]},
                          "candidates[0].pattern", "length"),
+    "bad_senses_duplicate": ("the same vehicle twice in a sensing batch", {**SENSES, "senses": [SENSE, SENSE]},
+                             "senses", "invalid"),
+    "bad_senses_step": ("a Sense of another step inside a batch",
+                        {**SENSES, "senses": [{**SENSE, "step": 6122}]}, "senses[0].step", "invalid"),
+    "bad_senses_item_nan": ("a NaN speed inside a batch", {**SENSES, "senses": [{**SENSE, "speed": NAN}]},
+                            "senses[0].speed", "nonfinite"),
+    "bad_acks_phase": ("an act-phase Ack inside a sense-phase batch",
+                       {**ACKS, "acks": [{**ACK, "sender": "ramp.3"}]}, "acks[0].phase", "invalid"),
+    "bad_actions_item_mode": ("an unknown mode inside an action batch",
+                              {**ACTIONS, "actions": [{**ACTION, "mode": "manual"}]}, "actions[0].mode", "enum"),
     "bad_not_a_map": ("an array instead of a map", ["bsm", 1], "$", "type"),
     "bad_truncated": ("a BSM cut in half", msgpack.packb(BSM)[:100], "$", "malformed"),
     "bad_opcode": ("the never-used MessagePack byte 0xc1", b"\xc1", "$", "malformed"),
