@@ -5,7 +5,7 @@
 - `PublisherPool`: one declared publisher per id (e.g. the RSU's command per vehicle).
 - `Subscriber`: decode each sample on Zenoh's thread and call `handler(key, msg)`.
 - `ImpairedSubscriber`: decode, then push into an `ImpairedInbox` (seeded drop/delay);
-  the process takes due messages with `pop_due(now)`.
+  the process takes due messages with `pop_due(now)` (`on_push` tells it one is held).
 
 Callbacks never raise: undecodable payloads are counted in a `RejectCounter` by reason (plus
 `key_mismatch` when a message's id differs from its key's id, `delete` for delete samples),
@@ -226,6 +226,7 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         rejects: RejectCounter | None = None,
         counters: LinkCounters | None = None,
         check_key: bool = True,
+        on_push: Callable[[], None] | None = None,
     ):
         if clock not in ("sim", "wall"):
             raise ValueError(f"clock must be 'sim' or 'wall', got {clock!r}")
@@ -234,6 +235,7 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         self.inbox: ImpairedInbox[M] = ImpairedInbox(model, counters)
         self._seen: dict[str, int] = {}
         self._cond = threading.Condition()
+        self._on_push = on_push
         self._sub = session.declare_subscriber(key_expr, self._on_sample)
 
     @property
@@ -251,11 +253,13 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
                 now = time.monotonic()
                 deadline = None if deadline is None else now + (deadline - sent)
                 sent = now
-            self.inbox.push(msg, stream, seq, sent, deadline)
+            held = self.inbox.push(msg, stream, seq, sent, deadline)
             with self._cond:
                 if seq > self._seen.get(stream, -1):
                     self._seen[stream] = seq
                 self._cond.notify_all()
+            if held and self._on_push is not None:
+                self._on_push()
         except BaseException as exc:  # noqa: BLE001 -- never raise into Zenoh's thread
             self.handler_failed(exc)
 

@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-
-import numpy as np
+from numbers import Integral, Real
 
 from messages.errors import UserError
+
+# No numpy at import: the vehicle agent (one OS process per CAV) uses these checks through the IDM,
+# and numpy would add ~10 MB and ~40 ms to every agent. numpy's scalars register as Integral/Real.
 
 __all__ = ["ParameterError", "check_finite", "check_positive", "check_nonneg", "check_range"]
 
@@ -22,6 +24,8 @@ class ParameterError(UserError):
 
 def check_finite(name: str, value: object) -> None:
     """Raise unless every entry of `value` is a finite number."""
+    import numpy as np
+
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)):
         got = value if arr.size == 1 else f"{int(np.sum(~np.isfinite(arr)))} non-finite entries"
@@ -50,7 +54,7 @@ def check_range(name: str, value: float, lo: float, hi: float) -> float:
 
 
 def check_int_range(name: str, value: object, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+    if isinstance(value, bool) or not isinstance(value, Integral):
         raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
     if not lo <= int(value) <= hi:
         raise ParameterError(name, f"an integer in [{lo}, {hi}]", value)
@@ -65,7 +69,7 @@ def check_choice(name: str, value: object, choices: Iterable[str]) -> str:
 
 
 def _number(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+    if isinstance(value, bool) or not isinstance(value, Real):
         raise ParameterError(name, "a number", value)
     v = float(value)
     if not math.isfinite(v):

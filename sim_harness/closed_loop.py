@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from messages import keys
-from messages.clock import LockstepClock, WallClock
+from messages.clock import LockstepClock, WallClock, tune_for_realtime
 from messages.codec import RejectCounter
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, link_models
@@ -42,10 +42,14 @@ from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Se
 from messages.session import Router, open_session
 from messages.transport import Publisher, PublisherPool, Subscriber
 
-from .network import through_lane
+from rsu.params import GAP_REF_MARGIN
+
+from .network import E_MAIN_ACC, through_lane
 from .spawner import PLACEMENTS, AgentSpawner
 from .strategies import RunContext, Strategy
 
+GUARD_S = 1.0  # s, reaction margin of the on-board collision avoidance and the lane-end hand-over
+MERGE_HEADWAY_S = 0.5  # s, least time headway the merge gate accepts, to its new leader and follower
 PHASE_TIMEOUT_S = 10.0  # s (wall) for one lockstep phase; an agent silent that long is declared dead
 SPAWN_TIMEOUT_S = 30.0  # s (wall) for new agents to come alive (many start at once on 2 cores)
 RSU_START_TIMEOUT_S = 30.0  # s (wall)
@@ -126,9 +130,16 @@ class AgentDriven:
     def _init_driving(self, world) -> None:
         world.declare_columns(mode=("str", "autonomous"), cmd_accel="float", cmd_age_s=("float", -1.0))
         z = world.scenario.zones
-        # lane discipline in the RSU's area: mainline buffer start to merging-area end (see _apply)
+        # lane discipline in the RSU's area: mainline buffer start to merging-area end, or further
+        # downstream while a vehicle there is under control (see _apply)
         self.discipline_span = (z.main_control[0] - z.main_buffer_max_m, z.merging_area[1])
         self.controlled_now: set[str] = set()  # read by the metrics (Gap_min on controlled vehicles)
+        self.v_ctrl0: dict[str, float] = {}  # speed when RSU control began (Gap_min = k x v_i0)
+        # merge gate: Gap_min = k x v_i0 with the planner's reference margin, so the gap one step later still holds
+        self.gap_k = world.scenario.safety.gap_min_headway_s * (1.0 + GAP_REF_MARGIN)  # s
+        self.acc_end = world.network.s_accel_end  # m, s of the acceleration lane's end
+        self.gated_vids: set[str] = set()  # vehicles the merge gate moved (summary: merges_gated)
+        self.guard_steps = 0  # commanded steps capped by SUMO's safe speed (see _apply)
         self.orphans: set[str] = set()  # agent died: SUMO drives
         self.last_action: dict[str, Action] = {}
         self.mode_steps: dict[str, int] = defaultdict(int)
@@ -136,18 +147,38 @@ class AgentDriven:
 
     def _apply(self, world, acts: dict[str, Action]) -> None:
         self.controlled_now = {v for v, a in acts.items() if a.mode == "commanded"}  # for the metrics
+        states = world.states()
+        self.v_ctrl0 = {v: self.v_ctrl0.get(v, states[v].speed) for v in self.controlled_now}
+        lo, hi = self.discipline_span  # ... reaching as far downstream as a vehicle under control
+        hi = max([hi] + [states[v].s for v in self.controlled_now])
         for vid in sorted(acts):
             a = acts[vid]
             commanded = a.mode == "commanded"
-            world.set_accel(vid, a.accel, exact=commanded)
-            st = world.states()[vid]
+            st = states[vid]
+            in_acc_lane = st.edge == E_MAIN_ACC and st.lane == 0
+            # The plan knows neither the lane end nor an uncontrolled vehicle in its way: within
+            # GUARD_S plus its braking distance of the end, an unmerged vehicle is left to SUMO's safe
+            # speed and lane changer, which stop it in time; so is one closing in on an uncontrolled
+            # leader faster than its own braking can absorb (the vehicle's collision avoidance).
+            b = world.decel_max
+            near_end = in_acc_lane and self.acc_end - st.s <= st.speed * (GUARD_S + st.speed / (2.0 * b))
+            if commanded and in_acc_lane and not near_end:
+                self._merge_gate(world, vid, st, states)
+            else:
+                world.end_merge(vid)
+            guard = (commanded and st.leader_id is not None and st.leader_id not in self.controlled_now
+                     and 0.0 <= st.leader_gap < _guard_gap(st.speed, st.leader_speed, b))
+            self.guard_steps += guard
+            exact = commanded and not (near_end or guard)
+            world.set_accel(vid, a.accel, exact=exact)
             if st.origin == "main":
                 # Controlled mainline vehicles keep their lane (II-A). So do mainline vehicles in the
                 # other through lanes, inside the RSU's area: a cut-in into the merge lane lands,
                 # unplanned, in front of a vehicle tracking its plan (SUMO's lane changer accepts a
                 # few metres ahead of a slower follower), below that follower's Gap_min.
-                lo, hi = self.discipline_span
                 world.hold_lane(vid, commanded or (through_lane(st.edge, st.lane) > 0 and lo <= st.s <= hi))
+            else:  # a controlled ramp vehicle changes lanes only through the merge gate, then keeps its lane
+                world.hold_lane(vid, commanded and not in_acc_lane)
             world.annotate(vid, mode=a.mode, cmd_accel=a.accel if a.mode == "commanded" else float("nan"),
                            cmd_age_s=a.cmd_age_s)
             if self.last_action.get(vid) is not a:
@@ -158,6 +189,34 @@ class AgentDriven:
         for vid in sorted(self.orphans):
             world.annotate(vid, mode="sumo", cmd_accel=float("nan"), cmd_age_s=-1.0)
 
+    def _merge_gate(self, world, vid: str, st, states: dict) -> None:
+        """A commanded ramp vehicle in the acceleration lane merges as soon as the gaps in the target
+        lane keep (1 + margin) x Gap_min = k x v_i0 on both sides (II-A: the plan spaced the group
+        so; v_i0 of an uncontrolled follower: its speed now), and at least MERGE_HEADWAY_S of time
+        headway (Gap_min of a car that began its control crawling is a few metres). SUMO's own lane
+        changer, still on, waits for its driver's secure gap (tau = 1.75 s x v), which a plan
+        spaced on v_i0 does not open at freeway speed."""
+        lead, follow = world.left_neighbours(vid)
+        # SUMO looks for the left follower on this edge only: near s = 0 it is still upstream
+        behind = [v for v, o in states.items() if o.origin == "main" and through_lane(o.edge, o.lane) == 0 and o.s < st.s]
+        if behind:
+            follow = max(behind + ([follow] if follow is not None else []), key=lambda v: states[v].s)
+        if lead is not None:
+            ld = states[lead]
+            if ld.s - ld.length - st.s < max(self.gap_k * self.v_ctrl0[vid], MERGE_HEADWAY_S * st.speed):
+                return
+        if follow is not None:
+            f = states[follow]
+            if st.s - st.length - f.s < max(self.gap_k * self.v_ctrl0.get(follow, f.speed), MERGE_HEADWAY_S * f.speed):
+                return
+        world.merge_left(vid)
+        self.gated_vids.add(vid)
+
+
+def _guard_gap(v_follow: float, v_lead: float, b: float) -> float:
+    """Gap (m) a follower at v_follow needs behind a leader at v_lead: GUARD_S of travel, plus the
+    distance it closes while braking at b down to the leader's speed."""
+    return v_follow * GUARD_S + max(0.0, v_follow - v_lead) ** 2 / (2.0 * b)
 
 
 class OptimalControlStrategy(AgentDriven, Strategy):
@@ -201,6 +260,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.out = Path(run.out_dir)
         self.epoch = time.time() + 1.0  # realtime: sim t=0 one second from now (spawn slack)
         self.clock = LockstepClock() if self.lockstep else WallClock(self.epoch, o["speed"])
+        self._switch_interval = None if self.lockstep else tune_for_realtime()
         self.inbox = _Inbox()
         self.recorder = getattr(run, "recorder", None)
 
@@ -273,7 +333,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 self.inbox.rsu_reply = msg
             elif isinstance(msg, AckBatch):
                 for a in msg.acks:
-                    self.inbox.acks[a.sender] = a
+                    if self._hosted_by(a.sender, msg.worker):
+                        self.inbox.acks[a.sender] = a
             else:
                 self.inbox.acks[msg.sender] = msg
             self.inbox.cv.notify_all()
@@ -286,8 +347,16 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     def _on_actions(self, _key: str, batch: ActionBatch) -> None:
         with self.inbox.cv:
             for act in batch.actions:
-                self.inbox.actions[act.vid] = act
+                if self._hosted_by(act.vid, batch.worker):
+                    self.inbox.actions[act.vid] = act
             self.inbox.cv.notify_all()
+
+    def _hosted_by(self, vid: str, worker: str) -> bool:
+        """A batch speaks only for the worker's own agents (as a key speaks for its own vehicle)."""
+        if self.spawner.worker_of(vid) == worker:
+            return True
+        self.rejects.add("wrong_worker")
+        return False
 
     def _on_cmd_seen(self, _key: str, cmd: AccelCommand) -> None:
         self._cmd_log.append(cmd)  # list.append is atomic; drained by the recorder each step
@@ -505,6 +574,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 "unsatisfiable": ctrl.get("unsatisfiable", 0),
                 "search_ms_mean": ctrl.get("search_ms_mean"),
                 "search_ms_max": ctrl.get("search_ms_max"),
+                "merges_gated": len(self.gated_vids),
+                "guard_steps": self.guard_steps,
                 "fallback_steps": self.mode_steps.get("fallback", 0),
                 "commanded_steps": self.mode_steps.get("commanded", 0),
                 "autonomous_steps": self.mode_steps.get("autonomous", 0),
@@ -543,6 +614,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._session_cm.__exit__(None, None, None)
         if getattr(self, "router", None) is not None:
             self.router.close()
+        if getattr(self, "_switch_interval", None) is not None:
+            sys.setswitchinterval(self._switch_interval)
 
 
 def sense_message(k: int, t: float, st) -> Sense:

@@ -30,6 +30,7 @@ SPEED_MODE_DEFAULT = 31  # SUMO default: all checks on
 SPEED_MODE_EXACT = 0  # follow setSpeed exactly: no safe-speed, accel, decel or junction checks
 LANE_CHANGE_MODE_DEFAULT = 1621  # SUMO default
 LANE_CHANGE_MODE_HOLD = 513  # strategic changes only (route-forced), safety gaps respected
+LANE_CHANGE_MODE_MERGE = 1365  # SUMO's own changes as by default; a requested one only avoids immediate collisions
 ROW_GROUP_STEPS = 100  # steps per parquet row group (10 s at the default step)
 
 TRAJECTORY_FILE = "trajectories.parquet"
@@ -259,6 +260,7 @@ class World:
         self._mode_exact: set[str] = set()
         self._mode_soft: set[str] = set()
         self._held: set[str] = set()
+        self._merging: set[str] = set()  # vehicles in LANE_CHANGE_MODE_MERGE (merge_left)
         self._states: dict[str, VehicleState] | None = None
         self.closed = False
         args = [
@@ -384,6 +386,7 @@ class World:
             self._mode_exact.discard(vid)
             self._mode_soft.discard(vid)
             self._held.discard(vid)
+            self._merging.discard(vid)
         pairs = [(c.collider, c.victim) for c in ls.simulation.getCollisions()]
         collisions = sorted({v for p in pairs for v in p})
         teleports = list(ls.simulation.getStartingTeleportIDList())
@@ -500,19 +503,45 @@ class World:
             veh.setSpeedMode(vid, SPEED_MODE_DEFAULT)
         self._mode_exact.discard(vid)
         self._mode_soft.discard(vid)
-        if vid in self._held:
+        if vid in self._held or vid in self._merging:
             veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
             self._held.discard(vid)
+            self._merging.discard(vid)
+
+    def left_neighbours(self, vid: str) -> tuple[str | None, str | None]:
+        """Leader and follower of `vid` in the lane to its left (ids; None where there is none)."""
+        veh = self._ls.vehicle
+        lead, follow = veh.getLeftLeaders(vid), veh.getLeftFollowers(vid)
+        return (lead[0][0] if lead else None), (follow[0][0] if follow else None)
+
+    def merge_left(self, vid: str) -> None:
+        """Change `vid` one lane to the left within this step, checking only for an immediate
+        collision: the caller has checked the gaps (the CAV's merge gate); SUMO's lane changer
+        would ask for its driver's secure gaps (tau x v) instead. Undone by `end_merge`."""
+        veh = self._ls.vehicle
+        if vid not in self._merging:
+            veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_MERGE)
+            self._merging.add(vid)
+        veh.changeLane(vid, int(self.frame.lane[self.frame.row(vid)]) + 1, self.dt)
+
+    def end_merge(self, vid: str) -> None:
+        """Back to SUMO's lane changing (or the held lane) after `merge_left`."""
+        if vid in self._merging:
+            self._merging.discard(vid)
+            self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_HOLD if vid in self._held else LANE_CHANGE_MODE_DEFAULT)
 
     def hold_lane(self, vid: str, hold: bool = True) -> None:
         """Keep `vid` in its lane (only route-forced changes), as the paper assumes for
-        selected mainline vehicles; hold=False restores SUMO's default lane changing."""
+        selected mainline vehicles; hold=False restores SUMO's default lane changing. A merging
+        vehicle (`merge_left`) keeps its merge mode; `end_merge` applies this one."""
         if hold and vid not in self._held:
-            self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_HOLD)
             self._held.add(vid)
+            if vid not in self._merging:
+                self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_HOLD)
         elif not hold and vid in self._held:
-            self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
             self._held.discard(vid)
+            if vid not in self._merging:
+                self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
 
     def set_meter(self, state: str) -> None:
         """Ramp meter signal: "G" green, "y" yellow, "r" red (one ramp link)."""

@@ -116,3 +116,15 @@ def test_belief_keeps_the_newest_bsm():
     assert tab.update(bsm(1.0, -100.0, 20.0, 0.0, 10))
     assert not tab.update(bsm(0.9, -102.0, 20.0, 0.0, 9))  # a late, older BSM
     assert tab.observe(1.0)["m000001"].s == pytest.approx(-100.0)
+
+
+def test_the_agent_process_does_not_load_numpy_or_scipy():
+    """One OS process per CAV: numpy alone would add ~12 MB resident and ~40 ms to each agent's start
+    (measured: VmRSS 49.5 -> 37 MB), so the agent's import closure must stay without it."""
+    import subprocess
+    import sys
+
+    code = ("import sys, vehicle_agent.process, vehicle_agent.node, vehicle_agent.core, messages.session; "
+            "print(sorted(m for m in ('numpy', 'scipy', 'libsumo', 'rerun') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

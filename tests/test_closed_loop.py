@@ -93,6 +93,27 @@ def test_ideal_run_keeps_gap_min_on_controlled_vehicles(ideal):
     assert _controlled_gap_episodes(pq.read_table(out / "trajectories.parquet").to_pandas()) == (0, 0)
 
 
+def test_ramp_vehicles_merge_where_the_plan_put_them(tmp_path):
+    """Scenario 1, seed 2, 120 s (in-process twin: same controllers, same trajectories): a plan spaced
+    on Gap_min = 2 s x v_i0 leaves ramp cars gaps SUMO's lane changer refuses at 33 m/s (it wants
+    tau = 1.75 s x v); before the merge gate one ran to the end of the acceleration lane, stopped dead
+    there and was hit. Checked on the truth file: nobody reaches the lane end, no Gap_min violation."""
+    from sim_harness.runner import run_scenario
+    from sim_harness.scenario import load_scenario
+
+    sc = load_scenario("scenario1")
+    s = run_scenario(sc, "optimal_control_inproc", 2, tmp_path, duration_s=120.0, progress=False, record=False)
+    assert s["control"]["merges_gated"] >= 1
+    assert s["safety"]["collisions"] == 0 and s["safety"]["gap_violations_controlled"] == 0
+    assert s["safety"]["sumo_warnings"]["emergency_stop"] == 0
+    traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
+    assert _controlled_gap_episodes(traj) == (0, 0)
+    acc = traj[(traj["edge"] == "main_acc") & (traj["lane"] == 0)]
+    assert not acc.empty and acc["s"].max() < sc.network.accel_lane_m - 5.0
+    ramp_out = traj[(traj["origin"] == "ramp") & (traj["edge"] == "main_down")]["vid"].nunique()
+    assert ramp_out >= 5  # ramp cars did get through
+
+
 def test_decisions_on_record_match_the_summary(ideal):
     out, s = ideal
     recs = [json.loads(line) for line in (out / "decisions.jsonl").read_text().splitlines()]
@@ -155,6 +176,21 @@ def test_pooled_placement_gives_byte_identical_trajectories(ideal, tmp_path):
         assert p["v2x"][k] == s["v2x"][k] > 0, k
     assert p["v2x"]["rejected"] == {"harness": {}, "rsu": {}, "agents": 0}
     assert p["control"]["decisions"] == s["control"]["decisions"]
+
+
+def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
+    """Realtime (SUMO paced at 2x the wall clock, pool workers, agents and RSU on their own timers):
+    commands arrive, are applied while fresh, and nothing is lost on the ideal link."""
+    s = run(tmp_path, 40.0, "clock=realtime", "placement=pooled", "speed=2")
+    assert s["run"]["clock"] == "realtime"
+    v, c, r = s["v2x"], s["control"], s["robustness"]
+    # ideal link: everything received is delivered; only what is in flight at shutdown may be missing
+    assert v["bsm_received"] == v["bsm_delivered"] >= 0.99 * v["bsm_sent"] > 1000
+    assert v["cmd_received"] == v["cmd_delivered"] >= 0.99 * v["cmd_sent"] > 100
+    assert c["decisions"] >= 1 and c["commanded_steps"] > 500
+    assert c["fallback_steps"] <= 0.05 * c["commanded_steps"]
+    assert v["cmd_age_p99_ms"] < 300.0  # the agents' command timeout
+    assert r["realtime_overruns"] <= 0.05 * s["run"]["steps"]
 
 
 @pytest.mark.slow

@@ -122,6 +122,51 @@ def test_controlled_ramp_vehicle_merges_into_the_gap(tmp_path):
     assert "main_down" in {t["edge"][k] for k in rows}
 
 
+def _tight_merge(tmp_path, gate: bool):
+    """A ramp car at 33 m/s reaches the merge point in the middle of a 2.4 s gap between two
+    mainline cars at 33 m/s (~37 m each side: more than Gap_min = 2 s x its 15 m/s at control
+    start, less than SUMO's secure gap of tau = 1.75 s x 33 m/s; departures timed so). Returns
+    (s where it reached the through lane and whether it was then between the two cars, or None;
+    the neighbours seen from the acceleration lane)."""
+    sc = _scenario(lanes=1)
+    dem = _demand([("m000000", 0.0, 0), ("m000001", 2.4, 0), ("r000000", 32.6, 0)])
+    merged, seen = None, set()
+    with World(sc, 1, 0.1, tmp_path, demand=dem, write_trajectories=False) as w:
+        for _ in range(1000):
+            f = w.frame
+            if "r000000" in f.ids:
+                w.set_accel("r000000", 1.5 * (32.99 - f.speed[f.row("r000000")]), exact=True)
+                st = w.states()["r000000"]
+                if st.edge == "main_acc" and st.lane == 0 and st.s > 5.0:
+                    seen.add(w.left_neighbours("r000000"))
+                    if gate:
+                        w.merge_left("r000000")
+            ev = w.step()
+            assert not ev.collisions
+            if "r000000" not in w.frame.ids:
+                if merged is not None:
+                    break
+                continue
+            sts = w.states()
+            st = sts["r000000"]
+            if merged is None and (st.edge, st.lane) in (("main_acc", 1), ("main_down", 0)):
+                assert {"m000000", "m000001"} <= set(sts)  # both still on the road at the merge
+                between = "m000001" in sts and sts["m000000"].s > st.s > sts["m000001"].s
+                merged = (st.s, between)
+    return merged, seen
+
+
+def test_merge_left_executes_a_merge_sumo_s_lane_changer_refuses(tmp_path):
+    # SUMO's own lane changer does not take the gap: the car merges behind both (the premise)
+    merged, seen = _tight_merge(tmp_path / "sumo", gate=False)
+    assert ("m000000", "m000001") in seen
+    assert merged is not None and not merged[1]
+    # merge_left: into the gap at once, between the two neighbours, without a collision
+    merged, seen = _tight_merge(tmp_path / "gate", gate=True)
+    assert seen == {("m000000", "m000001")}
+    assert merged is not None and merged[1] and merged[0] < 15.0  # one step after the first call
+
+
 def test_states_agree_with_libsumo_getters(tmp_path):
     sc = load_scenario("scenario1")
     with World(sc, 2, 0.1, tmp_path, duration_s=60.0, write_trajectories=False) as w:

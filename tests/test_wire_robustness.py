@@ -391,6 +391,40 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
     assert st["uplink"]["sent"] == 3 and st["missing_cmds"] == 0
 
 
+@pytest.mark.timeout(120)
+def test_lockstep_agent_holds_a_delayed_command_until_its_sim_time(wire, tmp_path):
+    """Downlink latency 0.2 s, lockstep: a command received at t = 0 is applied at t = 0.2 and not
+    before, however long the wall-clock pause between the steps (here past the agent's idle wait)."""
+    vid = "r000001"
+    log = tmp_path / "agent.log"
+    conf = json.dumps({"connect": [wire.endpoint], "impairment": {"downlink": {"latency_s": 0.2}}})
+    agent = _start(["vehicle_agent.process", "--config-json", conf, "--vid", vid, "--lifeline"], log)
+    sense_key, ack_key, act_key = f"{ROOT}/sim/sense/{vid}", f"{ROOT}/clock/ack/{vid}", f"{ROOT}/sim/action/{vid}"
+    try:
+        _alive(agent, wire, f"{ROOT}/alive/agent/{vid}", log)
+        modes = {}
+        for step in range(3):
+            t = round(0.1 * step, 1)
+            wire.put(sense_key, pack(sense_map(vid, step, t)))
+            wire.wait_reply(ack_key, lambda m, k=step: m.get("step") == k)
+            expect = {}
+            if step == 0:
+                wire.put(f"{ROOT}/v2x/cmd/{vid}", pack(cmd_map(vid, 0, accel=-1.5, t=t, valid_until=2.0)))
+                expect = {vid: 0}
+            wire.put(f"{ROOT}/clock/tick", pack(tick_map(step, t, "act", expect)))
+            act = wire.wait_reply(act_key, lambda m, k=step: m.get("step") == k)
+            modes[step] = (act["mode"], act["cmd_seq"])
+            if step == 1:
+                time.sleep(0.6)  # the held command outlives the agent's idle wait (0.2 s wall)
+        assert agent.poll() is None, log.read_text()[-2000:]
+        assert modes == {0: ("autonomous", -1), 1: ("autonomous", -1), 2: ("commanded", 0)}
+        assert _finish(agent) == 0, log.read_text()[-2000:]
+    finally:
+        if agent.poll() is None:
+            agent.kill()
+            agent.wait()
+
+
 def senses_garbage(worker: str, vid: str, rng: random.Random) -> list[tuple[bytes, str]]:
     good = {"t": "senses", "v": 1, "step": 0, "sim_time": 0.0, "worker": worker, "senses": [sense_map(vid, 0, 0.0)]}
     return [

@@ -8,8 +8,10 @@ publishes `sim/action/<vid>` and `clock/ack/<vid>`, and holds the liveliness tok
 Lockstep, per step k: Sense(k) -> publish the BSM if due, Ack(sense, seq). Tick(act, expect) ->
 wait until the expected command seq has physically arrived, deliver what the downlink model says
 is due at t_k, decide, publish Action(k). In a pool worker (lockstep) the `PoolDriver` carries
-Sense, Ack and Action for all the worker's agents in one batch each. Realtime: every Sense is a control period: BSM if due,
-deliver due commands, decide, Action -- the harness applies whatever action it has at its step.
+Sense, Ack and Action for all the worker's agents in one batch each.
+Realtime: every Sense is a control period: BSM if due, deliver due commands, decide, Action -- the
+harness applies whatever action it has at its step; a command that becomes due in between is
+applied at once (the agent sleeps until then, woken by each arrival).
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_o
 
 LOCKSTEP_WAIT_S = 5.0  # s (wall); an expected command that has not arrived by then is counted missing
 TIME_EPS = 1e-9  # s; delivery at sent+delay must not slip a step to float round-off
-REALTIME_POLL_S = 0.002  # s (wall); realtime: how often a waiting command is looked at
+IDLE_WAIT_S = 0.2  # s (wall); how often an idle agent looks at `closed`
+_WAKE = object()  # realtime: a command is held (its due time may be now)
 
 
 class AgentNode:
@@ -68,7 +71,7 @@ class AgentNode:
         self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink)
         self.cmds: ImpairedSubscriber[AccelCommand] = ImpairedSubscriber(
             s, keys.cmd(site, vid), downlink, expect=AccelCommand, clock="sim" if self.lockstep else "wall",
-            rejects=self.rejects,
+            rejects=self.rejects, on_push=None if self.lockstep else (lambda: self._events.put(_WAKE)),
         )
         self._subs: list = [self.cmds]
         self._pubs = [self._pub_bsm]
@@ -94,22 +97,32 @@ class AgentNode:
             self._events.put(tick)
 
     def _run(self) -> None:
-        wait = 0.2 if self.lockstep else REALTIME_POLL_S
         while not self.closed.is_set():
             try:
-                ev = self._events.get(timeout=wait)
+                ev = self._events.get(timeout=self._wait())
             except queue.Empty:
-                # realtime: a command that becomes due between two sensing periods is applied at once
-                due = self.cmds.inbox.next_due()
-                if not self.lockstep and due is not None and due <= time.monotonic() and self._sense is not None:
-                    self._act(self._sense.step, None)
-                continue
+                if self.lockstep:
+                    continue  # lockstep acts on Tick(act) only: a held command waits for its sim time
+                ev = _WAKE
             if ev is None:
                 break
-            if isinstance(ev, Sense):
+            if ev is _WAKE:
+                # realtime: a command that becomes due between two sensing periods is applied at once
+                due = self.cmds.inbox.next_due()
+                if due is not None and due <= time.monotonic() and self._sense is not None:
+                    self._act(self._sense.step, None)
+            elif isinstance(ev, Sense):
                 self._handle_sense(ev)
             else:
                 self._handle_act(ev)
+
+    def _wait(self) -> float:
+        """Lockstep: idle until the next event. Realtime: until the next event or the due time of
+        the earliest held command (woken by each arrival, so nothing polls)."""
+        due = None if self.lockstep or self._sense is None else self.cmds.inbox.next_due()
+        if due is None:
+            return IDLE_WAIT_S
+        return min(IDLE_WAIT_S, max(0.0, due - time.monotonic()))
 
     def _handle_sense(self, sense: Sense) -> None:
         if self.lockstep:
@@ -135,11 +148,11 @@ class AgentNode:
             sent_bsm = 1
         return Ack(step=sense.step, phase="sense", sender=self.vid, seq=self._bsm_seq, n=sent_bsm)
 
-    def act_step(self, tick: Tick) -> Action | None:
-        """Phase 3: wait for the command the RSU says it sent, take what the downlink delivers by
-        t_k, decide. None before the first Sense."""
+    def act_step(self, tick: Tick, wait_s: float = LOCKSTEP_WAIT_S) -> Action | None:
+        """Phase 3: wait (at most `wait_s`) for the command the RSU says it sent, take what the
+        downlink delivers by t_k, decide. None before the first Sense."""
         expected = tick.expect.get(self.vid, -1)
-        if expected >= 0 and not self.cmds.wait_for({self.vid: expected}, LOCKSTEP_WAIT_S):
+        if expected >= 0 and not self.cmds.wait_for({self.vid: expected}, wait_s):
             self.missing_cmds += 1
         return self._decide(tick.step, tick.sim_time + TIME_EPS)
 
@@ -231,7 +244,13 @@ class PoolDriver:
 
     def _sense(self, batch: SenseBatch) -> None:
         self._batch = batch
-        acks = [node.sense_step(s) for s in batch.senses if (node := self._nodes.get(s.vid)) is not None]
+        acks = []
+        for s in batch.senses:
+            node = self._nodes.get(s.vid)
+            if node is None:  # not (or no longer) hosted here: the harness times it out
+                self.rejects.add("not_hosted")
+            else:
+                acks.append(node.sense_step(s))
         self._pub_ack.put(AckBatch(step=batch.step, phase="sense", worker=self.worker, acks=acks))
 
     def _act(self, tick: Tick) -> None:
@@ -239,9 +258,10 @@ class PoolDriver:
         if batch is None or batch.step != tick.step:
             return  # no agent of this worker sensed this step
         acts = []
+        deadline = time.monotonic() + LOCKSTEP_WAIT_S  # one wait for the batch, as agents in parallel would
         for s in batch.senses:
             node = self._nodes.get(s.vid)
-            act = node.act_step(tick) if node is not None else None
+            act = node.act_step(tick, max(0.0, deadline - time.monotonic())) if node is not None else None
             if act is not None:
                 acts.append(act)
         self._pub_act.put(ActionBatch(step=tick.step, worker=self.worker, actions=acts))

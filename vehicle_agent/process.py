@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 
 from messages import keys
-from messages.clock import WallClock
+from messages.clock import WallClock, tune_for_realtime
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, LinkModel, link_models
 from messages.session import open_session
@@ -86,6 +86,8 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     _, downlink_model = link_models(spec, int(conf["seed"]))
     downlink: LinkModel | None = None if spec.downlink.ideal else downlink_model
     wall = WallClock(conf["epoch"], conf["speed"]) if conf["clock"] == "realtime" else None
+    if wall is not None:
+        tune_for_realtime()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -104,7 +106,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
                 cmd_timeout_s=conf["cmd_timeout_s"] or CMD_TIMEOUT_S,
                 fallback=bool(conf["fallback"]),
             )
-            with lock:  # registered before the harness can see its liveliness token and batch it
+            with lock:  # the driver takes the lock too: it cannot batch the agent before it is registered
                 nodes[vid] = AgentNode(session, conf["site"], cfg, downlink, seed=int(conf["seed"]),
                                        clock_mode=conf["clock"], clock=wall, pooled=pooled)
 
