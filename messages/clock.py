@@ -8,20 +8,8 @@
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
-
-GIL_SWITCH_S = 0.0005  # s; Python's default is 5 ms, which a Zenoh callback may wait behind busy code
-
-
-def tune_for_realtime() -> float:
-    """Realtime processes: a message callback waits at most GIL_SWITCH_S for the interpreter lock
-    (measured: receive latency next to a CPU-bound thread ~5 ms -> 0.44 ms). Returns the previous
-    interval, for a process that goes back to lockstep."""
-    previous = sys.getswitchinterval()
-    sys.setswitchinterval(GIL_SWITCH_S)
-    return previous
 
 CLOCKS = ("lockstep", "realtime")
 

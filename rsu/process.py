@@ -27,7 +27,7 @@ import numpy as np
 import zenoh
 
 from messages import keys
-from messages.clock import LockstepClock, WallClock, tune_for_realtime
+from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, link_models
@@ -434,7 +434,6 @@ def _load_conf(args: argparse.Namespace) -> dict:
         conf["clock"] = args.clock
     if conf["clock"] == "realtime":
         conf.setdefault("epoch", time.time())
-        tune_for_realtime()
     keys.check_id(conf["site"], "site")
     return conf
 

@@ -34,7 +34,7 @@ import numpy as np
 import zenoh
 
 from messages import keys
-from messages.clock import LockstepClock, WallClock, tune_for_realtime
+from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, link_models
@@ -260,7 +260,6 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.out = Path(run.out_dir)
         self.epoch = time.time() + 1.0  # realtime: sim t=0 one second from now (spawn slack)
         self.clock = LockstepClock() if self.lockstep else WallClock(self.epoch, o["speed"])
-        self._switch_interval = None if self.lockstep else tune_for_realtime()
         self.inbox = _Inbox()
         self.recorder = getattr(run, "recorder", None)
 
@@ -614,8 +613,6 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._session_cm.__exit__(None, None, None)
         if getattr(self, "router", None) is not None:
             self.router.close()
-        if getattr(self, "_switch_interval", None) is not None:
-            sys.setswitchinterval(self._switch_interval)
 
 
 def sense_message(k: int, t: float, st) -> Sense:

@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 
 from messages import keys
-from messages.clock import WallClock, tune_for_realtime
+from messages.clock import WallClock
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, LinkModel, link_models
 from messages.session import open_session
@@ -86,8 +86,6 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     _, downlink_model = link_models(spec, int(conf["seed"]))
     downlink: LinkModel | None = None if spec.downlink.ideal else downlink_model
     wall = WallClock(conf["epoch"], conf["speed"]) if conf["clock"] == "realtime" else None
-    if wall is not None:
-        tune_for_realtime()
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
