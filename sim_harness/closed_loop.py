@@ -177,7 +177,7 @@ class AgentDriven:
                 # unplanned, in front of a vehicle tracking its plan (SUMO's lane changer accepts a
                 # few metres ahead of a slower follower), below that follower's Gap_min.
                 world.hold_lane(vid, commanded or (through_lane(st.edge, st.lane) > 0 and lo <= st.s <= hi))
-            else:  # a controlled ramp vehicle changes lanes only through the merge gate, then keeps its lane
+            else:  # a controlled ramp vehicle changes lanes once, to merge (gate or SUMO), then keeps its lane
                 world.hold_lane(vid, commanded and not in_acc_lane)
             world.annotate(vid, mode=a.mode, cmd_accel=a.accel if a.mode == "commanded" else float("nan"),
                            cmd_age_s=a.cmd_age_s)
