@@ -2,7 +2,7 @@
 
 Every .rrd in RUN_DIR (recording.rrd from the harness, rsu.rrd from the RSU, ...) carries the
 same recording id, so the viewer shows them as ONE recording. The viewer's gRPC server is
-bound to 127.0.0.1 (`--bind`; Rerun's default is 0.0.0.0) and usage analytics are off for the
+bound to 127.0.0.1 (`--bind`; Rerun's own default is every interface) and usage analytics are off for the
 spawned process (see `sim_harness.recording.rerun_cli_env`). Without a display the command
 prints how to open the files elsewhere and exits 0.
 """

@@ -7,6 +7,7 @@ This file is also the program the two processes run: `python THIS_FILE vehicle|r
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import signal
 import subprocess
@@ -196,7 +197,12 @@ def test_config_defaults_and_file_precedence(tmp_path):
     assert json.loads(c.get_json("scouting/gossip/enabled")) is False
     assert json.loads(c.get_json("scouting/delay")) == 0
     (ep,) = json.loads(c.get_json("listen/endpoints"))
-    assert ep.startswith("tcp/127.0.0.1:") and not ep.endswith(":7447")
+    proto, _, hostport = ep.partition("/")
+    host, port = hostport.rsplit(":", 1)
+    assert proto == "tcp" and ipaddress.ip_address(host).is_loopback
+    # a port the OS handed out (its ephemeral range), not a fixed well-known one
+    lo, hi = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+    assert lo <= int(port) <= hi
     c = zenoh_config("client", connect=["tcp/127.0.0.1:1234"])
     assert json.loads(c.get_json("listen/endpoints")) == []
     assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:1234"]

@@ -3,6 +3,7 @@ there is no display; bad input is a one-line error with exit code 2."""
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import stat
@@ -37,12 +38,23 @@ def run_dir(tmp_path):
     return d
 
 
+def _addresses(tokens) -> set[str]:
+    """The tokens that are IP addresses."""
+    out = set()
+    for t in tokens:
+        try:
+            out.add(str(ipaddress.ip_address(t)))
+        except ValueError:
+            pass
+    return out
+
+
 def test_headless_prints_how_to_open_and_exits_0(run_dir):
     proc = ecoramp("view", str(run_dir), env=headless_env())
     assert proc.returncode == 0, proc.stderr
     assert "rerun --bind 127.0.0.1 recording.rrd rsu.rrd" in proc.stdout
     assert "rerun analytics disable" in proc.stdout
-    assert "0.0.0.0" not in proc.stdout
+    assert _addresses(proc.stdout.split()) == {"127.0.0.1"}  # every address it tells you to bind is loopback
     assert "trajectories.parquet" not in proc.stdout
 
 
@@ -79,7 +91,7 @@ def test_with_a_display_spawns_a_loopback_viewer_without_analytics(run_dir, tmp_
     assert argv[:3] == ["--bind", "127.0.0.1", "--new"]
     assert [Path(a).name for a in argv[3:]] == ["recording.rrd", "rsu.rrd"]
     assert all(Path(a).is_absolute() for a in argv[3:])
-    assert "0.0.0.0" not in argv
+    assert _addresses(argv) == {"127.0.0.1"}
     assert spawned["CI"] and spawned["FORCE"] is None  # Rerun's analytics pipeline is off under CI
 
 
