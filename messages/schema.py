@@ -271,52 +271,62 @@ class Action(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, ta
 BATCH_MAX = 1024  # agents in one pool worker's batch
 
 
-class SenseBatch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="senses"):
+class _Batch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
+    """Base of the pool batches (lockstep, pooled placement): one message per worker and step
+    instead of one per agent. Only the simulator's plumbing is batched; each agent still publishes
+    its own BSMs and receives its own commands on its own keys. The items (field `_items`) are
+    unique by `_item_id` and all of the batch's step."""
+
+    _items: ClassVar[str]
+    _item_id: ClassVar[str] = "vid"
+
+    def _check(self) -> None:
+        items = getattr(self, self._items)
+        _unique(self._items, [getattr(x, self._item_id) for x in items])
+        for i, x in enumerate(items):
+            if x.step != self.step:  # type: ignore[attr-defined]
+                raise CodecError(f"{self._items}[{i}].step", "invalid",
+                                 f"expected {self.step} (the batch's step), got {x.step}")  # type: ignore[attr-defined]
+
+
+class SenseBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="senses"):
     """Lockstep, pooled placement: the Sense of every agent one pool worker hosts, harness -> that worker.
+    worker: the pool worker's id; senses: <= 1024, vids unique, every one of this step."""
 
-    Only the simulator's plumbing is batched (one message per worker and step instead of one per
-    agent); each agent still publishes its own BSMs and receives its own commands on its own keys.
-    worker: the pool worker's id; senses: <= 1024, vids unique, every one of this step.
-    """
-
+    _items = "senses"
     step: Step
     sim_time: SimTime
     worker: Id
     senses: Annotated[list[Sense], Meta(max_length=BATCH_MAX)]
 
-    def _check(self) -> None:
-        _unique("senses", [x.vid for x in self.senses])
-        _same_step("senses", self.step, self.senses)
 
-
-class AckBatch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="acks"):
+class AckBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="acks"):
     """Lockstep, pooled placement: the sense-phase `Ack` of every agent of one worker's batch,
-    pool worker -> harness. acks: <= 1024, senders unique, every one of this step and phase."""
+    pool worker -> harness.
+    acks: <= 1024, senders unique, every one of this step and phase."""
 
+    _items, _item_id = "acks", "sender"
     step: Step
     phase: Literal["sense", "decide", "act"]
     worker: Id
     acks: Annotated[list[Ack], Meta(max_length=BATCH_MAX)]
 
     def _check(self) -> None:
-        _unique("acks", [x.sender for x in self.acks])
-        _same_step("acks", self.step, self.acks)
+        super()._check()
         for i, a in enumerate(self.acks):
             if a.phase != self.phase:
                 raise CodecError(f"acks[{i}].phase", "invalid", f"expected {self.phase!r} (the batch's phase), got {a.phase!r}")
 
 
-class ActionBatch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="actions"):
+class ActionBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="actions"):
     """Lockstep, pooled placement: the `Action` of every agent of one worker's batch, pool worker ->
-    harness. actions: <= 1024, vids unique, every one of this step."""
+    harness.
+    actions: <= 1024, vids unique, every one of this step."""
 
+    _items = "actions"
     step: Step
     worker: Id
     actions: Annotated[list[Action], Meta(max_length=BATCH_MAX)]
-
-    def _check(self) -> None:
-        _unique("actions", [x.vid for x in self.actions])
-        _same_step("actions", self.step, self.actions)
 
 
 class GroupAnnounce(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="group"):
@@ -382,12 +392,6 @@ class PlanAnnounce(_Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
                 raise CodecError(
                     f"candidates[{i}].pattern", "length", f"expected {len(self.order)} letters (len(order)), got {len(c.pattern)}"
                 )
-
-
-def _same_step(name: str, step: int, items: list) -> None:
-    for i, x in enumerate(items):
-        if x.step != step:
-            raise CodecError(f"{name}[{i}].step", "invalid", f"expected {step} (the batch's step), got {x.step}")
 
 
 def _unique(name: str, ids: list[str]) -> None:

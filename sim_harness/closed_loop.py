@@ -151,17 +151,17 @@ class AgentDriven:
         self.v_ctrl0 = {v: self.v_ctrl0.get(v, states[v].speed) for v in self.controlled_now}
         lo, hi = self.discipline_span  # ... reaching as far downstream as a vehicle under control
         hi = max([hi] + [states[v].s for v in self.controlled_now])
+        b = world.decel_max
         for vid in sorted(acts):
             a = acts[vid]
             commanded = a.mode == "commanded"
             st = states[vid]
             in_acc_lane = st.edge == E_MAIN_ACC and st.lane == 0
-            # The plan knows neither the lane end nor an uncontrolled vehicle in its way: within
-            # GUARD_S plus its braking distance of the end, an unmerged vehicle is left to SUMO's safe
-            # speed and lane changer, which stop it in time; so is one closing in on an uncontrolled
-            # leader faster than its own braking can absorb (the vehicle's collision avoidance).
-            b = world.decel_max
-            near_end = in_acc_lane and self.acc_end - st.s <= st.speed * (GUARD_S + st.speed / (2.0 * b))
+            # The plan knows neither the lane end nor an uncontrolled vehicle in its way: closer to
+            # the end than the guard gap to a standing obstacle, an unmerged vehicle is left to SUMO's
+            # safe speed and lane changer, which stop it in time; so is one closing in on an
+            # uncontrolled leader faster than its own braking can absorb (collision avoidance).
+            near_end = in_acc_lane and self.acc_end - st.s <= _guard_gap(st.speed, 0.0, b)
             if commanded and in_acc_lane and not near_end:
                 self._merge_gate(world, vid, st, states)
             else:
@@ -189,6 +189,11 @@ class AgentDriven:
         for vid in sorted(self.orphans):
             world.annotate(vid, mode="sumo", cmd_accel=float("nan"), cmd_age_s=-1.0)
 
+    def driving_counts(self) -> dict[str, int]:
+        """The summary's control counters of actuation: merges, guarded and per-mode steps."""
+        return {"merges_gated": len(self.gated_vids), "guard_steps": self.guard_steps,
+                **{f"{m}_steps": self.mode_steps.get(m, 0) for m in ("fallback", "commanded", "autonomous")}}
+
     def _merge_gate(self, world, vid: str, st, states: dict) -> None:
         """A commanded ramp vehicle in the acceleration lane merges as soon as the gaps in the target
         lane keep (1 + margin) x Gap_min = k x v_i0 on both sides (II-A: the plan spaced the group
@@ -197,10 +202,9 @@ class AgentDriven:
         changer, still on, waits for its driver's secure gap (tau = 1.75 s x v), which a plan
         spaced on v_i0 does not open at freeway speed."""
         lead, follow = world.left_neighbours(vid)
-        # SUMO looks for the left follower on this edge only: near s = 0 it is still upstream
-        behind = [v for v, o in states.items() if o.origin == "main" and through_lane(o.edge, o.lane) == 0 and o.s < st.s]
-        if behind:
-            follow = max(behind + ([follow] if follow is not None else []), key=lambda v: states[v].s)
+        if follow is None:  # SUMO looks on this edge only: near s = 0 the follower is still upstream
+            behind = [v for v, o in states.items() if o.origin == "main" and through_lane(o.edge, o.lane) == 0 and o.s < st.s]
+            follow = max(behind, key=lambda v: states[v].s, default=None)
         if lead is not None:
             ld = states[lead]
             if ld.s - ld.length - st.s < max(self.gap_k * self.v_ctrl0[vid], MERGE_HEADWAY_S * st.speed):
@@ -573,11 +577,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 "unsatisfiable": ctrl.get("unsatisfiable", 0),
                 "search_ms_mean": ctrl.get("search_ms_mean"),
                 "search_ms_max": ctrl.get("search_ms_max"),
-                "merges_gated": len(self.gated_vids),
-                "guard_steps": self.guard_steps,
-                "fallback_steps": self.mode_steps.get("fallback", 0),
-                "commanded_steps": self.mode_steps.get("commanded", 0),
-                "autonomous_steps": self.mode_steps.get("autonomous", 0),
+                **self.driving_counts(),
                 "policy": self.run.options["policy"],
             },
             "robustness": {

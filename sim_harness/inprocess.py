@@ -112,11 +112,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
             "control": {
                 "groups": ctrl.get("groups", 0), "decisions": ctrl.get("decisions", 0),
                 "replans": ctrl.get("replans", 0), "unsatisfiable": ctrl.get("unsatisfiable", 0),
-                "merges_gated": len(self.gated_vids),
-                "guard_steps": self.guard_steps,
-                "fallback_steps": self.mode_steps.get("fallback", 0),
-                "commanded_steps": self.mode_steps.get("commanded", 0),
-                "autonomous_steps": self.mode_steps.get("autonomous", 0),
+                **self.driving_counts(),
                 "policy": self.run.options["policy"],
             },
         }

@@ -1,8 +1,9 @@
 """Spawning vehicle agents: one OS process per CAV (`process`) or many per worker (`pooled`).
 
 Both placements run the same `vehicle_agent.node.AgentNode`; each agent has its own identity, keys
-and liveliness token (a pool worker's agents share its Zenoh session). A child's stdin is its lifeline: the harness holds the write end, so when the
-harness dies (even by SIGKILL) the pipe closes and the child shuts down -- no orphans, no held ports.
+and liveliness token (a pool worker's agents share its Zenoh session). A child's stdin is its
+lifeline: the harness holds the write end, so when the harness dies (even by SIGKILL) the pipe
+closes and the child shuts down -- no orphans, no held ports.
 Children are started with `subprocess` (fork+exec), never a bare fork: a forked Zenoh process hangs.
 `pool_cmd` replaces the local interpreter for pool workers, e.g. `ssh hostB /opt/ecoramp/.venv/bin/ecoramp
 agent`: ssh carries the same stdin lifeline, so remote workers are driven and reaped like local ones.

@@ -20,6 +20,8 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import msgpack
@@ -268,12 +270,18 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
 
 
-def _start(args: list[str], log: Path) -> subprocess.Popen:
-    fh = open(log, "wb")
-    p = subprocess.Popen([sys.executable, "-m", *args], stdin=subprocess.PIPE, stdout=fh, stderr=subprocess.STDOUT,
-                         env=_env(), cwd=REPO)
-    fh.close()
-    return p
+@contextmanager
+def _running(args: list[str], log: Path) -> Iterator[subprocess.Popen]:
+    """`python -m ARGS` with a stdin lifeline, output to `log`; killed on the way out if still running."""
+    with open(log, "wb") as fh:
+        p = subprocess.Popen([sys.executable, "-m", *args], stdin=subprocess.PIPE, stdout=fh,
+                             stderr=subprocess.STDOUT, env=_env(), cwd=REPO)
+    try:
+        yield p
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 def _finish(p: subprocess.Popen, timeout: float = 20.0) -> int:
@@ -301,8 +309,7 @@ def test_rsu_rejects_and_counts_garbage_and_keeps_answering_ticks(wire, tmp_path
     rng = random.Random(5)
     out = tmp_path / "rsu"
     log = tmp_path / "rsu.log"
-    rsu = _start(["rsu.process", "--connect", wire.endpoint, "--out", str(out), "--lifeline"], log)
-    try:
+    with _running(["rsu.process", "--connect", wire.endpoint, "--out", str(out), "--lifeline"], log) as rsu:
         _alive(rsu, wire, f"{ROOT}/alive/rsu", log)
         # two mainline cars upstream and a ramp car in the ramp buffer zone: (origin, s at t=0 (m), speed (m/s))
         plausible = {"m000001": ("main", -600.0, 30.0), "m000002": ("main", -650.0, 30.0),
@@ -325,10 +332,6 @@ def test_rsu_rejects_and_counts_garbage_and_keeps_answering_ticks(wire, tmp_path
             assert rsu.poll() is None
         time.sleep(0.5)  # the last garbage callbacks finish before the lifeline closes
         assert _finish(rsu) == 0, log.read_text()[-2000:]
-    finally:
-        if rsu.poll() is None:
-            rsu.kill()
-            rsu.wait()
     stats = json.loads((out / "rsu_stats.json").read_text())
     assert stats["rejected"] == dict(expected)
     assert sum(expected.values()) > 150
@@ -347,11 +350,10 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
     stats_file = tmp_path / "agent_stats.jsonl"
     log = tmp_path / "agent.log"
     conf = json.dumps({"connect": [wire.endpoint], "stats_file": str(stats_file)})
-    agent = _start(["vehicle_agent.process", "--config-json", conf, "--vid", vid, "--lifeline"], log)
     cmd_key, sense_key = f"{ROOT}/v2x/cmd/{vid}", f"{ROOT}/sim/sense/{vid}"
     ack_key, act_key = f"{ROOT}/clock/ack/{vid}", f"{ROOT}/sim/action/{vid}"
     expected: Counter = Counter()
-    try:
+    with _running(["vehicle_agent.process", "--config-json", conf, "--vid", vid, "--lifeline"], log) as agent:
         _alive(agent, wire, f"{ROOT}/alive/agent/{vid}", log)
         for step in range(3):
             t = round(0.1 * step, 1)
@@ -378,10 +380,6 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
             assert agent.poll() is None
         time.sleep(0.5)
         assert _finish(agent) == 0, log.read_text()[-2000:]
-    finally:
-        if agent.poll() is None:
-            agent.kill()
-            agent.wait()
     lines = [json.loads(x) for x in stats_file.read_text().splitlines()]
     assert len(lines) == 1 and lines[0]["vid"] == vid
     st = lines[0]
@@ -398,9 +396,8 @@ def test_lockstep_agent_holds_a_delayed_command_until_its_sim_time(wire, tmp_pat
     vid = "r000001"
     log = tmp_path / "agent.log"
     conf = json.dumps({"connect": [wire.endpoint], "impairment": {"downlink": {"latency_s": 0.2}}})
-    agent = _start(["vehicle_agent.process", "--config-json", conf, "--vid", vid, "--lifeline"], log)
     sense_key, ack_key, act_key = f"{ROOT}/sim/sense/{vid}", f"{ROOT}/clock/ack/{vid}", f"{ROOT}/sim/action/{vid}"
-    try:
+    with _running(["vehicle_agent.process", "--config-json", conf, "--vid", vid, "--lifeline"], log) as agent:
         _alive(agent, wire, f"{ROOT}/alive/agent/{vid}", log)
         modes = {}
         for step in range(3):
@@ -419,10 +416,6 @@ def test_lockstep_agent_holds_a_delayed_command_until_its_sim_time(wire, tmp_pat
         assert agent.poll() is None, log.read_text()[-2000:]
         assert modes == {0: ("autonomous", -1), 1: ("autonomous", -1), 2: ("commanded", 0)}
         assert _finish(agent) == 0, log.read_text()[-2000:]
-    finally:
-        if agent.poll() is None:
-            agent.kill()
-            agent.wait()
 
 
 def senses_garbage(worker: str, vid: str, rng: random.Random) -> list[tuple[bytes, str]]:
@@ -448,10 +441,9 @@ def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wir
     stats_file = tmp_path / "agent_stats.jsonl"
     log = tmp_path / "pool.log"
     conf = json.dumps({"connect": [wire.endpoint], "stats_file": str(stats_file)})
-    pool = _start(["vehicle_agent.process", "--config-json", conf, "--pool", worker, "--lifeline"], log)
     senses_key = f"{ROOT}/sim/senses/{worker}"
     expected: Counter = Counter()
-    try:
+    with _running(["vehicle_agent.process", "--config-json", conf, "--pool", worker, "--lifeline"], log) as pool:
         for vid in vids:
             pool.stdin.write(f"spawn {vid}\n".encode())
             pool.stdin.flush()
@@ -482,10 +474,6 @@ def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wir
             assert pool.poll() is None
         time.sleep(0.5)
         assert _finish(pool) == 0, log.read_text()[-2000:]
-    finally:
-        if pool.poll() is None:
-            pool.kill()
-            pool.wait()
     lines = {x.get("vid", x.get("pool")): x for x in map(json.loads, stats_file.read_text().splitlines())}
     assert set(lines) == {*vids, worker}
     assert lines[worker]["rejected_by_reason"] == dict(expected)

@@ -125,18 +125,14 @@ class AgentNode:
         return min(IDLE_WAIT_S, max(0.0, due - time.monotonic()))
 
     def _handle_sense(self, sense: Sense) -> None:
+        ack = self.sense_step(sense)
         if self.lockstep:
-            self._pub_ack.put(self.sense_step(sense))
-            return
-        self._sense = sense
-        if self.core.bsm_due(sense.sim_time):
-            self._publish_bsm(sense)
-        self._act(sense.step, None)
+            self._pub_ack.put(ack)
+        else:
+            self._act(sense.step, None)
 
     def _handle_act(self, tick: Tick) -> None:
-        act = self.act_step(tick)
-        if act is not None:
-            self._pub_act.put(act)
+        self._put_action(self.act_step(tick))
 
     # --- lockstep phases (called on the agent's thread, or by its pool worker's driver) ---------
     def sense_step(self, sense: Sense) -> Ack:
@@ -157,7 +153,9 @@ class AgentNode:
         return self._decide(tick.step, tick.sim_time + TIME_EPS)
 
     def _act(self, step: int, now: float | None) -> None:
-        act = self._decide(step, now)
+        self._put_action(self._decide(step, now))
+
+    def _put_action(self, act: Action | None) -> None:
         if act is not None:
             self._pub_act.put(act)
 
