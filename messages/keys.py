@@ -12,7 +12,7 @@ Root `ecoramp/<site>`; one chunk per plane, then the kind, then the id where the
 | `ecoramp/<site>/sim/action/<vid>`       | `Action`         | agent -> harness            |
 | `ecoramp/<site>/sim/senses/<worker>`    | `SenseBatch`     | harness -> pool worker      |
 | `ecoramp/<site>/sim/actions/<worker>`   | `ActionBatch`    | pool worker -> harness      |
-| `ecoramp/<site>/clock/tick`             | `Tick`           | harness -> all              |
+| `ecoramp/<site>/clock/tick/<phase>`     | `Tick`           | harness -> RSU (decide), agents (act) |
 | `ecoramp/<site>/clock/ack/<sender>`     | `Ack` (`AckBatch`) | any -> harness            |
 | `ecoramp/<site>/alive/agent/<vid>`      | liveliness token | agent                       |
 | `ecoramp/<site>/alive/rsu`              | liveliness token | RSU                         |
@@ -21,6 +21,9 @@ Root `ecoramp/<site>`; one chunk per plane, then the kind, then the id where the
 Lockstep in pooled placement batches the simulator's plumbing per pool worker (`sim/senses`,
 `sim/actions`, and an `AckBatch` on the worker's ack key); V2X stays one key per vehicle.
 One key per vehicle lets a router's access-control rules confine a vehicle to its own keys.
+The clock has one key per phase so that each process receives only the ticks it acts on (the RSU
+decide, the agents act): a tick carries one `expect` entry per vehicle, and every agent decoding
+every tick cost each agent process a wake-up and a ~100-entry decode per phase for nothing.
 Sites and ids are single chunks: 1..64 characters without `* $ # ? /`, whitespace or control
 characters, and not starting with `@` (`schema.ID_PATTERN`).
 """
@@ -34,6 +37,7 @@ from messages.errors import UserError
 from messages.schema import ID_PATTERN, ID_TEXT, TAGS, Message
 
 ROOT = "ecoramp"
+PHASES = ("sense", "decide", "act")  # the lockstep phases (`Tick.phase`), one clock key each
 DEFAULT_SITE = "sr91"  # SR-91 E at Serfas Club Dr, the paper's test site
 
 _ID = re.compile(ID_PATTERN)
@@ -48,7 +52,7 @@ _SCHEME: dict[str, tuple[str, bool, type | None]] = {
     "action": ("sim/action", True, TAGS["action"]),
     "senses": ("sim/senses", True, TAGS["senses"]),
     "actions": ("sim/actions", True, TAGS["actions"]),
-    "tick": ("clock/tick", False, TAGS["tick"]),
+    "tick": ("clock/tick", True, TAGS["tick"]),
     "ack": ("clock/ack", True, TAGS["ack"]),
     "alive_agent": ("alive/agent", True, None),
     "alive_rsu": ("alive/rsu", False, None),
@@ -77,6 +81,10 @@ def _key(kind: str, site: str, ident: str | None = None) -> str:
     check_id(site, "site")
     if not has_id:
         return f"{ROOT}/{site}/{path}"
+    if kind == "tick":
+        if ident not in PHASES:
+            raise UserError("phase", f"one of {', '.join(PHASES)}", ident)
+        return f"{ROOT}/{site}/{path}/{ident}"
     field = {"ack": "sender", "senses": "worker", "actions": "worker"}.get(kind, "vid")
     return f"{ROOT}/{site}/{path}/{check_id(ident, field)}"
 
@@ -111,9 +119,9 @@ def actions(site: str, worker: str) -> str:
     return _key("actions", site, worker)
 
 
-def tick(site: str) -> str:
-    """`ecoramp/<site>/clock/tick`: the lockstep clock."""
-    return _key("tick", site)
+def tick(site: str, phase: str) -> str:
+    """`ecoramp/<site>/clock/tick/<phase>`: the lockstep clock's ticks of one phase."""
+    return _key("tick", site, phase)
 
 
 def ack(site: str, sender: str) -> str:
@@ -175,6 +183,11 @@ def all_actions(site: str) -> str:
     return _all("actions", site)
 
 
+def all_tick(site: str) -> str:
+    """`ecoramp/<site>/clock/tick/*`: the ticks of every phase."""
+    return _all("tick", site)
+
+
 def all_ack(site: str) -> str:
     """`ecoramp/<site>/clock/ack/*`."""
     return _all("ack", site)
@@ -215,6 +228,8 @@ def parse(key: str) -> KeyInfo:
     if kind is not None:
         rest = parts[4:]
         if _SCHEME[kind][1]:
+            if kind == "tick" and not (len(rest) == 1 and rest[0] in PHASES):
+                raise ValueError(f"key {key!r}: expected a phase ({', '.join(PHASES)}) after clock/tick")
             if len(rest) == 1 and _ID.search(rest[0]) and len(rest[0]) <= 64:
                 return KeyInfo(kind, site, rest[0])
         elif not rest:

@@ -132,7 +132,7 @@ class _Decoding:
         self.rejects = rejects if rejects is not None else RejectCounter()
         self.check_key = check_key
         self.handler_errors = 0
-        self._key_ids: dict[str, str | None] = {}  # key -> its id chunk (parse once per key)
+        self._key_ids: dict[str, tuple[str | None, str | None]] = {}  # key -> (kind, id chunk), parsed once
 
     def decode(self, sample: zenoh.Sample) -> tuple[str, Any] | None:
         key = str(sample.key_expr)
@@ -146,21 +146,22 @@ class _Decoding:
             self.rejects.add(exc)
             return None
         if self.check_key:
-            claimed = _key_id(msg)
-            if claimed is not None:
+            try:
+                kind, kid = self._key_ids[key]
+            except KeyError:
                 try:
-                    kid = self._key_ids[key]
-                except KeyError:
-                    try:
-                        kid = keys.parse(key).id
-                    except ValueError:
-                        kid = None
-                    if len(self._key_ids) > 65_536:
-                        self._key_ids.clear()
-                    self._key_ids[key] = kid
-                if kid is not None and kid != claimed:
-                    self.rejects.add("key_mismatch")
-                    return None
+                    info = keys.parse(key)
+                    kind, kid = info.kind, info.id
+                except ValueError:
+                    kind, kid = None, None
+                if len(self._key_ids) > 65_536:
+                    self._key_ids.clear()
+                self._key_ids[key] = (kind, kid)
+            # a tick's key names its phase; other keys name the sender (vid, sender or worker)
+            claimed = getattr(msg, "phase", None) if kind == "tick" else _key_id(msg)
+            if kid is not None and claimed is not None and kid != claimed:
+                self.rejects.add("key_mismatch")
+                return None
         return key, msg
 
     def handler_failed(self, exc: BaseException) -> None:

@@ -134,6 +134,8 @@ class RsuNode:
         self.out_dir = out_dir
         self.rejects = RejectCounter()
         self.stats = {"missing_bsm": 0, "agents_lost": 0, "lost_notice_ms": [], "lost_wall": {}}
+        # lockstep, wall s: waiting for the expected BSMs; deciding (deliver, control, publish)
+        self._wall = {"wait_bsm": 0.0, "decide": 0.0}
         self._cv = threading.Condition()
         self._lost: set[str] = set()  # liveliness DELETE seen, not yet applied
         self._back: set[str] = set()
@@ -143,14 +145,14 @@ class RsuNode:
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
             clock="sim" if self.lockstep else "wall", rejects=self.rejects,
         )
-        self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid))
+        self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=False)
         self._pub_ack = Publisher(session, keys.ack(site, "rsu"))
         self._pub_group = Publisher(session, keys.group(site))
         self._pub_plan = Publisher(session, keys.plan(site))
         self._alive = session.liveliness().declare_subscriber(keys.all_alive_agents(site), self._on_alive, history=True)
         self._subs = [self.bsms]
         if self.lockstep:
-            self._subs.append(Subscriber(session, keys.tick(site), self._on_tick, expect=Tick, rejects=self.rejects))
+            self._subs.append(Subscriber(session, keys.tick(site, "decide"), self._on_tick, expect=Tick, rejects=self.rejects))
         self._token = session.liveliness().declare_token(keys.alive_rsu(site))
         self._up_model = None if spec.uplink.ideal else up_model
         self.rec = RsuRecording(conf["record"], self.core, self._up_model) if conf.get("record") else None
@@ -242,10 +244,14 @@ class RsuNode:
                     tick = self._events.get(timeout=0.2)
                 except queue.Empty:
                     continue
+                w0 = time.perf_counter()  # telemetry only (rsu_stats.json decide_wall_s)
                 self.clock.advance(tick.sim_time)
                 self._wait_bsms(tick.expect)
+                w1 = time.perf_counter()
                 sent = self.decide(tick.sim_time, set(tick.expect))
                 self._pub_ack.put(Tick(step=tick.step, sim_time=tick.sim_time, phase="act", expect=sent))
+                self._wall["wait_bsm"] += w1 - w0
+                self._wall["decide"] += time.perf_counter() - w1
         else:
             self._run_realtime(stop)
 
@@ -283,6 +289,7 @@ class RsuNode:
             "lost_notice_ms_max": notice[-1] if notice else None,
             "aoi_p50_ms": _ms(_quantile(ages, 0.5)),
             "aoi_p99_ms": _ms(_quantile(ages, 0.99)),
+            "decide_wall_s": {k: round(v, 3) for k, v in self._wall.items()} if self.lockstep else None,
         }
 
     def close(self) -> None:

@@ -283,8 +283,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self._alive = s.liveliness().declare_subscriber(keys.all_alive(self.site), self._on_alive, history=True)
         self._subs.append(Subscriber(s, keys.all_actions(self.site), self._on_actions, expect=ActionBatch,
                                      rejects=self.rejects))
-        self._pub_tick = Publisher(s, keys.tick(self.site))
-        self._pub_sense = PublisherPool(s, lambda vid: keys.sense(self.site, vid))
+        self._pub_tick = {ph: Publisher(s, keys.tick(self.site, ph)) for ph in ("decide", "act")}
+        self._pub_sense = PublisherPool(s, lambda vid: keys.sense(self.site, vid), express=False)
         self._pub_senses = PublisherPool(s, lambda worker: keys.senses(self.site, worker))
         # pooled lockstep: sensing, acks and actions go one batch per pool worker (see PoolDriver)
         self.batched = self.lockstep and o["placement"] == "pooled"
@@ -314,6 +314,9 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.counters = defaultdict(int)
         self.kills: list[dict] = []
         self._rsu_killed_at: float | None = None
+        # lockstep: wall s in each phase (sense: Sense out -> all Acks in; decide: Tick(decide) -> the
+        # RSU's reply; act: Tick(act) -> all Actions in); the rest of a run is the harness's own
+        self.phase_wall: dict[str, float] = defaultdict(float)
 
     def _start_rsu(self) -> None:
         self.inbox.rsu_alive = False
@@ -472,10 +475,13 @@ class OptimalControlStrategy(AgentDriven, Strategy):
 
     def _lockstep(self, world, k: int, t: float, states: dict, driven: list[str]) -> None:
         ib = self.inbox
+        clk = time.perf_counter  # wall time per phase, for run.phase_wall_s (telemetry only)
+        t0 = clk()
         # 1. sensing -> BSMs
         self._sense(world, k, t, states, driven)
         self._await("sense", lambda: all(_answered(ib.acks.get(v), k) or v not in self.driven or v in ib.lost
                                          for v in driven), world, driven, k)
+        t1 = clk()
         driven = sorted(self.driven)
         with ib.cv:
             for v in driven:
@@ -488,7 +494,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             with ib.cv:
                 ib.rsu_reply = None
             expect = {v: self.bsm_seq[v] for v in driven if self.bsm_seq.get(v, -1) >= 0}
-            self._pub_tick.put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
+            self._pub_tick["decide"].put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
             got = ib.wait(lambda: (ib.rsu_reply is not None and ib.rsu_reply.step == k) or not ib.rsu_alive,
                           PHASE_TIMEOUT_S)
             if got and ib.rsu_reply is not None and ib.rsu_reply.step == k:
@@ -497,13 +503,19 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 self.counters["rsu_missed_steps"] += 1
         else:
             self.counters["rsu_down_steps"] += 1
+        t2 = clk()
         # 3. agents act
-        self._pub_tick.put(Tick(step=k, sim_time=t, phase="act", expect=expect_cmd))
+        self._pub_tick["act"].put(Tick(step=k, sim_time=t, phase="act", expect=expect_cmd))
         self._await("act", lambda: all(_answered(ib.actions.get(v), k) or v not in self.driven or v in ib.lost
                                        for v in driven), world, driven, k)
         with ib.cv:
             acts = {v: ib.actions[v] for v in sorted(self.driven) if _answered(ib.actions.get(v), k)}
+        t3 = clk()
         self._apply(world, acts)
+        pw = self.phase_wall
+        pw["sense"] += t1 - t0
+        pw["decide"] += t2 - t1
+        pw["act"] += t3 - t2
 
     def _realtime(self, world, k: int, t: float, states: dict, driven: list[str]) -> None:
         self._sense(world, k, t, states, driven)
@@ -551,7 +563,9 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         lost = self.counters.get("agents_lost", 0)
         return {
             "run": {"clock": self.run.options["clock"], "placement": self.run.options["placement"],
-                    "agents_spawned": self.spawner.spawned, "router": self.endpoint},
+                    "agents_spawned": self.spawner.spawned, "router": self.endpoint,
+                    "phase_wall_s": {**{ph: round(self.phase_wall[ph], 3) for ph in ("sense", "decide", "act")},
+                                     "rsu": rsu.get("decide_wall_s")} if self.lockstep else None},
             "v2x": {
                 "bsm_sent": self.bsm_sent if self.lockstep else sum(a.get("uplink", {}).get("sent", 0) for a in agents),
                 "bsm_received": up.get("received", 0),
@@ -607,7 +621,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         if getattr(self, "session", None) is not None:
             self._alive.undeclare()
             self._token.undeclare()
-            self._pub_tick.close()
+            for pub in self._pub_tick.values():
+                pub.close()
             self._pub_sense.close()
             self._pub_senses.close()
             self._session_cm.__exit__(None, None, None)

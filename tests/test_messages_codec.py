@@ -469,3 +469,36 @@ def test_to_builtins_json_is_plain(bsm_fields):
     # the tap prints messages through msgspec.to_builtins: must be JSON-able and complete
     d = msgspec.to_builtins(Bsm(**bsm_fields))
     assert d == _wire_dict(Bsm, bsm_fields)
+
+
+# ---- construction-time checks agree with msgspec's decoder ------------------------------------------
+
+PROBES = [0, 1, -1, 2**63, True, False, 0.0, -0.0, 1.5, -1.0, 1e-300, 59999.5, 360.0, 163.8, 1e7, 1e10, -1e7,
+          math.nextafter(360.0, 0), math.nan, math.inf, -math.inf, "", "a", "main", "ramp", "track", "sense",
+          "commanded", "é", "a*b", "@x", "x" * 65, "\x01", None, [], {}]
+
+
+@FAST
+@given(messages, st.data())
+def test_construction_accepts_and_rejects_exactly_what_the_decoder_does(item, data):
+    """Oracle: msgspec's own (C) constraint checks while decoding. The compiled construction-time
+    fast path must take the same decision on the same field, and store the same value."""
+    cls, fields = item
+    scalars = [k for k, v in fields.items() if not isinstance(v, (list, dict))]
+    name = data.draw(st.sampled_from(scalars))
+    probe = data.draw(st.sampled_from(PROBES))
+    wire = msgpack.packb(_wire_dict(cls, {**fields, name: probe}), use_bin_type=True)
+    try:
+        decoded, dec_err = decode(wire), None
+    except CodecError as e:
+        decoded, dec_err = None, e
+    try:
+        built, err = _build(cls, {**fields, name: probe}), None
+    except CodecError as e:
+        built, err = None, e
+    if dec_err is None:
+        assert err is None, (name, probe, err)
+        assert getattr(built, name) == getattr(decoded, name) or probe != probe
+        assert type(getattr(built, name)) is type(getattr(decoded, name))
+    else:
+        assert err is not None and err.field == dec_err.field, (name, probe, dec_err, err)

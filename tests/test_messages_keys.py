@@ -18,7 +18,8 @@ def test_scheme_matches_the_documented_table():
     assert keys.cmd(SITE, VID) == "ecoramp/sr91/v2x/cmd/ramp.3"
     assert keys.sense(SITE, VID) == "ecoramp/sr91/sim/sense/ramp.3"
     assert keys.action(SITE, VID) == "ecoramp/sr91/sim/action/ramp.3"
-    assert keys.tick(SITE) == "ecoramp/sr91/clock/tick"
+    assert keys.tick(SITE, "decide") == "ecoramp/sr91/clock/tick/decide"
+    assert keys.tick(SITE, "act") == "ecoramp/sr91/clock/tick/act"
     assert keys.ack(SITE, "rsu") == "ecoramp/sr91/clock/ack/rsu"
     assert keys.group(SITE) == "ecoramp/sr91/rsu/group"
     assert keys.plan(SITE) == "ecoramp/sr91/rsu/plan"
@@ -28,9 +29,10 @@ def test_scheme_matches_the_documented_table():
 
 
 CONCRETE = [keys.bsm, keys.cmd, keys.sense, keys.action, keys.ack, keys.alive_agent]
-SITE_ONLY = [keys.tick, keys.group, keys.plan, keys.alive_rsu, keys.alive_harness]
+SITE_ONLY = [keys.group, keys.plan, keys.alive_rsu, keys.alive_harness]
 WILDCARDS = {keys.all_bsm: keys.bsm, keys.all_cmd: keys.cmd, keys.all_sense: keys.sense,
-             keys.all_action: keys.action, keys.all_ack: keys.ack, keys.all_alive_agents: keys.alive_agent}
+             keys.all_action: keys.action, keys.all_ack: keys.ack, keys.all_alive_agents: keys.alive_agent,
+             keys.all_tick: lambda site, _vid: keys.tick(site, "act")}
 
 
 def test_every_key_is_a_canonical_zenoh_key_and_parses_back():
@@ -44,10 +46,24 @@ def test_every_key_is_a_canonical_zenoh_key_and_parses_back():
         assert str(zenoh.KeyExpr(k)) == k
         info = keys.parse(k)
         assert (info.site, info.id) == (SITE, None) and getattr(keys, info.kind)(SITE) == k
+    for phase in ("sense", "decide", "act"):
+        k = keys.tick(SITE, phase)
+        assert str(zenoh.KeyExpr(k)) == k and keys.parse(k) == ("tick", SITE, phase)
+
+
+def test_each_phase_has_its_own_tick_key():
+    """The RSU subscribes to decide ticks, agents to act ticks: neither receives the other's."""
+    decide, act = zenoh.KeyExpr(keys.tick(SITE, "decide")), zenoh.KeyExpr(keys.tick(SITE, "act"))
+    assert not decide.intersects(act)
+    every = zenoh.KeyExpr(keys.all_tick(SITE))
+    assert every.intersects(decide) and every.intersects(act)
+    with pytest.raises(UserError) as info:
+        keys.tick(SITE, "later")
+    assert info.value.field == "phase"
 
 
 def test_wildcards_match_exactly_their_kind():
-    all_concrete = [fn(SITE, VID) for fn in CONCRETE] + [fn(SITE) for fn in SITE_ONLY]
+    all_concrete = [fn(SITE, VID) for fn in CONCRETE] + [fn(SITE) for fn in SITE_ONLY] + [keys.tick(SITE, "act")]
     for wild, concrete in WILDCARDS.items():
         w = zenoh.KeyExpr(wild(SITE))
         hits = [k for k in all_concrete if w.intersects(zenoh.KeyExpr(k))]
@@ -68,7 +84,7 @@ def test_bad_ids_raise_a_one_line_user_error(bad):
         keys.bsm(SITE, bad)
     assert info.value.field == "vid" and "\n" not in str(info.value)
     with pytest.raises(UserError) as info:
-        keys.tick(bad)
+        keys.tick(bad, "act")
     assert info.value.field == "site"
 
 
@@ -85,6 +101,7 @@ def test_any_id_we_accept_is_a_single_zenoh_chunk(ident):
 
 
 @pytest.mark.parametrize("key", ["ecoramp/sr91/v2x/bsm", "ecoramp/sr91/v2x/bsm/a/b", "ecoramp/sr91/clock/tick/x",
+                                 "ecoramp/sr91/clock/tick", "ecoramp/sr91/clock/tick/act/x",
                                  "other/sr91/v2x/bsm/a", "ecoramp/sr91/v2x/bsm/*", "ecoramp/sr91/v2x/spat/a",
                                  "ecoramp/a*/clock/tick", "ecoramp"])
 def test_parse_rejects_keys_outside_the_scheme(key):

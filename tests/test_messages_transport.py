@@ -342,7 +342,7 @@ def test_bus_tap_prints_messages_and_rejects_as_json_lines(router_process):
             bsm_pub = Publisher(s, keys.bsm(SITE, VID))
             assert bsm_pub.wait_matched(10)
             bsm_pub.put(_bsm(7))
-            Publisher(s, keys.tick(SITE)).put(Tick(step=3, sim_time=0.3, phase="sense", expect={VID: 7}))
+            Publisher(s, keys.tick(SITE, "sense")).put(Tick(step=3, sim_time=0.3, phase="sense", expect={VID: 7}))
             bsm_pub.put_bytes(b"\x81\xa1t\xa3bsm")  # a map with only a tag
             out, err = tap.communicate(timeout=20)
             token.undeclare()
@@ -375,7 +375,7 @@ def test_bus_tap_stops_on_duration_and_on_sigint(router_process):
                          stderr=subprocess.PIPE, text=True)
     try:
         with open_session("client", connect=[router_process]) as s:
-            probe = Publisher(s, keys.tick(keys.DEFAULT_SITE))
+            probe = Publisher(s, keys.tick(keys.DEFAULT_SITE, "act"))
             assert probe.wait_matched(10)  # the tap is subscribed, i.e. running its loop
             probe.close()
         time.sleep(0.2)

@@ -160,12 +160,15 @@ def sense_garbage(vid: str, other: str, rng: random.Random) -> list[tuple[bytes,
     return items + random_payloads(rng, 4)
 
 
-def tick_garbage() -> list[tuple[bytes, str]]:
+def tick_garbage(phase: str) -> list[tuple[bytes, str]]:
+    """Garbage for the `clock/tick/<phase>` key: undecodable ticks, and a valid tick of another phase."""
+    other = "act" if phase == "decide" else "decide"
     return [
         (pack(bsm_map("v1", 0)), "unexpected_type"),
-        (pack(tick_map(0, float("nan"), "decide", {})), "nonfinite"),
+        (pack(tick_map(0, float("nan"), phase, {})), "nonfinite"),
         (pack(tick_map(0, 0.0, "think", {})), "enum"),
-        (pack(tick_map(0, 0.0, "decide", {"v1": -3})), "range"),
+        (pack(tick_map(0, 0.0, phase, {"v1": -3})), "range"),
+        (pack(tick_map(0, 0.0, other, {})), "key_mismatch"),
     ]
 
 
@@ -323,10 +326,10 @@ def test_rsu_rejects_and_counts_garbage_and_keeps_answering_ticks(wire, tmp_path
                 expected += wire.put_all(f"{ROOT}/v2x/bsm/{vid}", bsm_garbage(vid, vids[i - 1], rng))
                 wire.delete(f"{ROOT}/v2x/bsm/{vid}")
                 expected["delete"] += 1
-            expected += wire.put_all(f"{ROOT}/clock/tick", tick_garbage())
+            expected += wire.put_all(f"{ROOT}/clock/tick/decide", tick_garbage("decide"))
             for vid, (origin, s0, v) in plausible.items():
                 wire.put(f"{ROOT}/v2x/bsm/{vid}", pack(bsm_map(vid, step, t, origin=origin, s=s0 + v * t, speed=v)))
-            wire.put(f"{ROOT}/clock/tick", pack(tick_map(step, t, "decide", {v: step for v in vids})))
+            wire.put(f"{ROOT}/clock/tick/decide", pack(tick_map(step, t, "decide", {v: step for v in vids})))
             reply = wire.wait_reply(f"{ROOT}/clock/ack/rsu", lambda m, k=step: m.get("step") == k)
             assert reply["t"] == "tick" and reply["phase"] == "act" and reply["sim_time"] == t
             assert rsu.poll() is None
@@ -359,7 +362,7 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
             t = round(0.1 * step, 1)
             expected += wire.put_all(cmd_key, cmd_garbage(vid, other, rng))
             expected += wire.put_all(sense_key, sense_garbage(vid, other, rng))
-            expected += wire.put_all(f"{ROOT}/clock/tick", tick_garbage())
+            expected += wire.put_all(f"{ROOT}/clock/tick/act", tick_garbage("act"))
             wire.delete(cmd_key)
             expected["delete"] += 1
             # it still answers its sensing with an Ack and a BSM
@@ -373,7 +376,7 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
             if step == 0:
                 wire.put(cmd_key, pack(cmd_map(vid, 0, accel=-1.0, t=t)))
                 expect = {vid: 0}
-            wire.put(f"{ROOT}/clock/tick", pack(tick_map(step, t, "act", expect)))
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(step, t, "act", expect)))
             act = wire.wait_reply(act_key, lambda m, k=step: m.get("step") == k)
             assert act["t"] == "action" and act["mode"] == "commanded" and act["cmd_seq"] == 0
             assert act["accel"] == -1.0 and act["cmd_age_s"] == pytest.approx(t)
@@ -408,7 +411,7 @@ def test_lockstep_agent_holds_a_delayed_command_until_its_sim_time(wire, tmp_pat
             if step == 0:
                 wire.put(f"{ROOT}/v2x/cmd/{vid}", pack(cmd_map(vid, 0, accel=-1.5, t=t, valid_until=2.0)))
                 expect = {vid: 0}
-            wire.put(f"{ROOT}/clock/tick", pack(tick_map(step, t, "act", expect)))
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(step, t, "act", expect)))
             act = wire.wait_reply(act_key, lambda m, k=step: m.get("step") == k)
             modes[step] = (act["mode"], act["cmd_seq"])
             if step == 1:
@@ -451,7 +454,7 @@ def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wir
         for step in range(3):
             t = round(0.1 * step, 1)
             expected += wire.put_all(senses_key, senses_garbage(worker, vids[0], rng))
-            expected += wire.put_all(f"{ROOT}/clock/tick", tick_garbage())
+            expected += wire.put_all(f"{ROOT}/clock/tick/act", tick_garbage("act"))
             batch = {"t": "senses", "v": 1, "step": step, "sim_time": t, "worker": worker,
                      "senses": [sense_map(v, step, t) for v in vids]}
             wire.put(senses_key, pack(batch))
@@ -465,7 +468,7 @@ def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wir
             if step == 0:  # a command to the first agent only
                 wire.put(f"{ROOT}/v2x/cmd/{vids[0]}", pack(cmd_map(vids[0], 0, accel=-1.0, t=t)))
                 expect = {vids[0]: 0}
-            wire.put(f"{ROOT}/clock/tick", pack(tick_map(step, t, "act", expect)))
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(step, t, "act", expect)))
             acts = wire.wait_reply(f"{ROOT}/sim/actions/{worker}", lambda m, k=step: m.get("step") == k)
             assert acts["t"] == "actions" and [a["vid"] for a in acts["actions"]] == vids
             first, second = acts["actions"]

@@ -1,6 +1,6 @@
 """One CAV's agent on Zenoh: onboard sensing in, BSMs up, commands down, the applied action out.
 
-Keys (see `messages.keys`): it reads `sim/sense/<vid>` (its own sensors, exact) and `clock/tick`,
+Keys (see `messages.keys`): it reads `sim/sense/<vid>` (its own sensors, exact) and `clock/tick/act`,
 publishes `v2x/bsm/<vid>` (uplink), reads `v2x/cmd/<vid>` (downlink, impaired here at the receiver),
 publishes `sim/action/<vid>` and `clock/ack/<vid>`, and holds the liveliness token
 `alive/agent/<vid>` while it lives.
@@ -68,7 +68,8 @@ class AgentNode:
         # pooled lockstep: the worker's PoolDriver hands this agent its Sense and Tick in batches
         self.pooled = pooled and self.lockstep
         s, vid = session, self.vid
-        self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink)
+        # a pool worker publishes its agents' BSMs in a burst: let Zenoh batch them
+        self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink, express=not self.pooled)
         self.cmds: ImpairedSubscriber[AccelCommand] = ImpairedSubscriber(
             s, keys.cmd(site, vid), downlink, expect=AccelCommand, clock="sim" if self.lockstep else "wall",
             rejects=self.rejects, on_push=None if self.lockstep else (lambda: self._events.put(_WAKE)),
@@ -82,7 +83,7 @@ class AgentNode:
             self._pubs += [self._pub_ack, self._pub_act]
             self._subs.append(Subscriber(s, keys.sense(site, vid), self._on, expect=Sense, rejects=self.rejects))
             if self.lockstep:
-                self._subs.append(Subscriber(s, keys.tick(site), self._on_tick, expect=Tick, rejects=self.rejects))
+                self._subs.append(Subscriber(s, keys.tick(site, "act"), self._on_tick, expect=Tick, rejects=self.rejects))
         self._token = s.liveliness().declare_token(keys.alive_agent(site, vid))
         if not self.pooled:
             self._worker = threading.Thread(target=self._run, name=f"agent-{vid}", daemon=True)
@@ -223,7 +224,7 @@ class PoolDriver:
         self._subs = [
             Subscriber(session, keys.senses(site, worker), lambda _k, m: self._events.put(m), expect=SenseBatch,
                        rejects=self.rejects),
-            Subscriber(session, keys.tick(site), self._on_tick, expect=Tick, rejects=self.rejects),
+            Subscriber(session, keys.tick(site, "act"), self._on_tick, expect=Tick, rejects=self.rejects),
         ]
         self._thread = threading.Thread(target=self._run, name=f"pool-{worker}", daemon=True)
         self._thread.start()
