@@ -579,7 +579,7 @@ def _fast_test(t: Any, env: dict[str, Any], name: str) -> str | None:
 def _compile(cls: type) -> Callable[[Any], None]:
     """One generated function per message class: each field's cheap test inline, and the full
     checker (which raises the precise error, or canonicalises an int given for a float) only when
-    that test fails or the field has none. Same result as running every checker, ~4x faster."""
+    that test fails or the field has none. Same result as running every checker, about twice as fast."""
     env: dict[str, Any] = {"isfinite": math.isfinite}
     lines = ["def validate(obj):"]
     for f in mi.type_info(cls).fields:  # type: ignore[union-attr]

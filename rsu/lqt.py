@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
+from scipy.linalg.lapack import dgesv as _gesv
 
 __all__ = [
     "FiniteHorizon",
@@ -65,6 +66,15 @@ def _per_step(a: np.ndarray | None, N: int, shape: tuple[int, ...]) -> np.ndarra
     return a
 
 
+def _solve(G: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
+    """G^-1 rhs by LAPACK gesv directly: np.linalg.solve adds ~4 us of checks per call, and the
+    recursion calls it once per step for a small G."""
+    _, _, sol, info = _gesv(G, rhs)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"finite_horizon: {what} is singular")
+    return sol
+
+
 def finite_horizon(
     A: np.ndarray,
     B: np.ndarray,
@@ -86,15 +96,20 @@ def finite_horizon(
     ff = np.empty((N, n))
     S = np.array(S_N, dtype=float)
     V = np.array(V_N, dtype=float)
+    Bt, At = B.T, A.T
+    affine = w is not None
+    rhs = np.empty((n, m + 1))  # [B'SA | B'(V - S w)]: one solve gives K_k and ff_k
     for k in range(N - 1, -1, -1):
         SB = S @ B
-        G = Rs[k] + B.T @ SB
-        Vw = V - S @ ws[k]
-        sol = np.linalg.solve(G, np.column_stack([SB.T @ A, B.T @ Vw]))
+        G = Rs[k] + Bt @ SB
+        Vw = V - S @ ws[k] if affine else V
+        rhs[:, :m] = SB.T @ A
+        rhs[:, m] = Bt @ Vw
+        sol = _solve(G, rhs, f"R_k + B'S_k+1 B at k = {k}")
         K[k] = sol[:, :m]
         ff[k] = sol[:, m]
         Acl = A - B @ K[k]
-        S = Qs[k] + A.T @ S @ Acl
+        S = Qs[k] + At @ S @ Acl
         S = 0.5 * (S + S.T)
         V = qs[k] + Acl.T @ Vw
     return FiniteHorizon(K=K, ff=ff, S0=S, V0=V)

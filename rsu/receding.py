@@ -515,7 +515,8 @@ class GroupTracker:
             if not v2:
                 break
             # soften inputs that hit a bound inside the window
-            unc = np.array([plan.ff[k] - plan.K[k] @ np.concatenate([S2[k], V2[k]]) for k in range(W)])
+            X2 = np.concatenate([S2[:W], V2[:W]], axis=1)
+            unc = plan.ff - np.matmul(plan.K, X2[:, :, None])[:, :, 0]
             ks, iv = np.nonzero(np.abs(unc - U2[:W]) > 1e-9)
             Rs[ks, iv, iv] *= 4.0
             pending = [vv for vv in v2 if vv.k < W]

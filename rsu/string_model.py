@@ -20,6 +20,7 @@ term w = (dt v_pred, 0, ..., 0) of z+ = A z + B u + w.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -54,11 +55,24 @@ class ReducedModel:
         return self.n_gaps + self.n
 
 
+def _frozen(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.setflags(write=False)  # the models are cached and shared: nobody may change them
+
+
+@lru_cache(maxsize=256)
 def full_model(n: int, dt: float, lead: bool = False) -> FullModel:
     """Exact ZOH discretisation of n double integrators; C gives gaps then speeds.
 
     With `lead`, C's first row is -p_0 (the predecessor's position enters the offset d).
+    Cached (the controllers ask for the same few models thousands of times); arrays read-only.
     """
+    fm = _full_model(n, dt, lead)
+    _frozen(fm.A, fm.B, fm.C)
+    return fm
+
+
+def _full_model(n: int, dt: float, lead: bool) -> FullModel:
     eye = np.eye(n)
     A = np.block([[eye, dt * eye], [np.zeros((n, n)), eye]])
     B = np.vstack([0.5 * dt * dt * eye, dt * eye])
@@ -90,8 +104,16 @@ def full_output_offset(
     return np.asarray(d, dtype=float)
 
 
+@lru_cache(maxsize=256)
 def reduced_model(n: int, dt: float, lead: bool = False) -> ReducedModel:
-    """Exact ZOH model in (gaps, speeds); gap i (follower i) uses v_{i-1} - v_i and u_{i-1} - u_i."""
+    """Exact ZOH model in (gaps, speeds); gap i (follower i) uses v_{i-1} - v_i and u_{i-1} - u_i.
+    Cached like `full_model`; arrays read-only."""
+    mdl = _reduced_model(n, dt, lead)
+    _frozen(mdl.A, mdl.B, mdl.w_unit)
+    return mdl
+
+
+def _reduced_model(n: int, dt: float, lead: bool) -> ReducedModel:
     off = 1 if lead else 0
     ng = n - 1 + off
     m = ng + n

@@ -139,3 +139,10 @@ def test_batched_dare_matches_scipy():
     for i in range(6):
         ref = sla.solve_discrete_are(mdl.A, mdl.B, Qs[i], Rs[i])
         assert np.allclose(P[i], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_a_singular_step_raises_linalg_error():
+    """R_k + B'S_{k+1}B singular (here R = 0 and S_N = 0) is an error, not a plan full of NaN."""
+    fm = full_model(2, 0.1)
+    with pytest.raises(np.linalg.LinAlgError, match="singular"):
+        finite_horizon(fm.A, fm.B, np.zeros((2, 2)), 5, np.zeros((4, 4)), None, np.zeros((4, 4)), np.zeros(4))
