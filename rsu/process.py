@@ -145,7 +145,8 @@ class RsuNode:
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
             clock="sim" if self.lockstep else "wall", rejects=self.rejects,
         )
-        self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=False)
+        # lockstep: the commands of a step go out as a burst; let Zenoh batch them (realtime keeps express)
+        self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=not self.lockstep)
         self._pub_ack = Publisher(session, keys.ack(site, "rsu"))
         self._pub_group = Publisher(session, keys.group(site))
         self._pub_plan = Publisher(session, keys.plan(site))

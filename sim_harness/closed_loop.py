@@ -284,7 +284,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self._subs.append(Subscriber(s, keys.all_actions(self.site), self._on_actions, expect=ActionBatch,
                                      rejects=self.rejects))
         self._pub_tick = {ph: Publisher(s, keys.tick(self.site, ph)) for ph in ("decide", "act")}
-        self._pub_sense = PublisherPool(s, lambda vid: keys.sense(self.site, vid), express=False)
+        # lockstep: one Sense per agent, all at once; let Zenoh batch the burst (realtime keeps express)
+        self._pub_sense = PublisherPool(s, lambda vid: keys.sense(self.site, vid), express=not self.lockstep)
         self._pub_senses = PublisherPool(s, lambda worker: keys.senses(self.site, worker))
         # pooled lockstep: sensing, acks and actions go one batch per pool worker (see PoolDriver)
         self.batched = self.lockstep and o["placement"] == "pooled"
