@@ -195,7 +195,9 @@ class AccelCommand(_Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
 
 
 class Tick(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="tick"):
-    """Lockstep clock, harness -> all, one publish per phase of a step.
+    """Lockstep clock, one publish per phase of a step on that phase's key: harness -> RSU on
+    `clock/tick/decide`, harness -> agents on `clock/tick/act`; the RSU answers its decide tick with
+    Tick(act, its command seqs) on `clock/ack/rsu`.
 
     expect: sender id (1..64 chars) -> the seq the receiver must have physically received from that
     sender before it acts in this phase (lets lockstep wait for in-flight messages). <= 1024 entries.

@@ -8,7 +8,8 @@
   the process takes due messages with `pop_due(now)` (`on_push` tells it one is held).
 
 Callbacks never raise: undecodable payloads are counted in a `RejectCounter` by reason (plus
-`key_mismatch` when a message's id differs from its key's id, `delete` for delete samples),
+`key_mismatch` when a message's vid/sender/worker differs from its key's id, or a tick's phase from
+its key's phase; `delete` for delete samples),
 handler exceptions are counted and logged.
 """
 
@@ -174,7 +175,7 @@ class Subscriber(_Decoding):
     """Decode samples on `key_expr` and call `handler(key, msg)` on Zenoh's receive thread.
 
     `expect`: the only message type accepted (others count as `unexpected_type`), or None for any.
-    `check_key`: reject a message whose vid/sender differs from its key's id chunk.
+    `check_key`: reject a message whose vid/sender/worker (a tick: phase) differs from its key's id chunk.
     """
 
     def __init__(

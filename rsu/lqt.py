@@ -70,8 +70,10 @@ def _solve(G: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
     """G^-1 rhs by LAPACK gesv directly: np.linalg.solve adds ~4 us of checks per call, and the
     recursion calls it once per step for a small G."""
     _, _, sol, info = _gesv(G, rhs)
-    if info != 0:
+    if info > 0:
         raise np.linalg.LinAlgError(f"finite_horizon: {what} is singular")
+    if info < 0:
+        raise ValueError(f"finite_horizon: LAPACK gesv rejected argument {-info} for {what}")
     return sol
 
 

@@ -134,7 +134,8 @@ class RsuNode:
         self.out_dir = out_dir
         self.rejects = RejectCounter()
         self.stats = {"missing_bsm": 0, "agents_lost": 0, "lost_notice_ms": [], "lost_wall": {}}
-        # lockstep, wall s: waiting for the expected BSMs; deciding (deliver, control, publish)
+        # lockstep, wall s: waiting for the expected BSMs (from the tick's arrival); deciding (deliver,
+        # control, publish the commands and the reply)
         self._wall = {"wait_bsm": 0.0, "decide": 0.0}
         self._cv = threading.Condition()
         self._lost: set[str] = set()  # liveliness DELETE seen, not yet applied

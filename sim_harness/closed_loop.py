@@ -315,8 +315,9 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.counters = defaultdict(int)
         self.kills: list[dict] = []
         self._rsu_killed_at: float | None = None
-        # lockstep: wall s in each phase (sense: Sense out -> all Acks in; decide: Tick(decide) -> the
-        # RSU's reply; act: Tick(act) -> all Actions in); the rest of a run is the harness's own
+        # lockstep: wall s in each phase (sense: building the Senses -> all Acks in; decide: Tick(decide)
+        # -> the RSU's reply; act: Tick(act) -> all Actions in); the rest (applying the actions, SUMO,
+        # metrics, recording) is the harness's own
         self.phase_wall: dict[str, float] = defaultdict(float)
 
     def _start_rsu(self) -> None:
