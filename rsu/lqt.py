@@ -66,14 +66,14 @@ def _per_step(a: np.ndarray | None, N: int, shape: tuple[int, ...]) -> np.ndarra
     return a
 
 
-def _solve(G: np.ndarray, rhs: np.ndarray, what: str) -> np.ndarray:
+def _solve(G: np.ndarray, rhs: np.ndarray, k: int) -> np.ndarray:
     """G^-1 rhs by LAPACK gesv directly: np.linalg.solve adds ~4 us of checks per call, and the
-    recursion calls it once per step for a small G."""
+    recursion calls it once per step for a small G (k: the step, for the error)."""
     _, _, sol, info = _gesv(G, rhs)
     if info > 0:
-        raise np.linalg.LinAlgError(f"finite_horizon: {what} is singular")
+        raise np.linalg.LinAlgError(f"finite_horizon: R_k + B'S_k+1 B is singular at k = {k}")
     if info < 0:
-        raise ValueError(f"finite_horizon: LAPACK gesv rejected argument {-info} for {what}")
+        raise ValueError(f"finite_horizon: LAPACK gesv rejected argument {-info} at k = {k}")
     return sol
 
 
@@ -107,7 +107,7 @@ def finite_horizon(
         Vw = V - S @ ws[k] if affine else V
         rhs[:, :m] = SB.T @ A
         rhs[:, m] = Bt @ Vw
-        sol = _solve(G, rhs, f"R_k + B'S_k+1 B at k = {k}")
+        sol = _solve(G, rhs, k)
         K[k] = sol[:, :m]
         ff[k] = sol[:, m]
         Acl = A - B @ K[k]
