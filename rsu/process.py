@@ -177,8 +177,7 @@ class RsuNode:
                 self._back.add(vid)
 
     def _on_tick(self, _key: str, tick: Tick) -> None:
-        if tick.phase == "decide":
-            self._events.put(tick)
+        self._events.put(tick)  # the decide key carries only decide ticks (the key check rejects others)
 
     # --- the decision -------------------------------------------------------------------------
     def _wait_bsms(self, expect: dict[str, int]) -> None:

@@ -503,10 +503,7 @@ class World:
             veh.setSpeedMode(vid, SPEED_MODE_DEFAULT)
         self._mode_exact.discard(vid)
         self._mode_soft.discard(vid)
-        if vid in self._held or vid in self._merging:
-            veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
-            self._held.discard(vid)
-            self._merging.discard(vid)
+        self._lane_changing(vid, held=False, merging=False)
 
     def left_neighbours(self, vid: str) -> tuple[str | None, str | None]:
         """Leader and follower of `vid` in the lane to its left (ids; None where there is none)."""
@@ -518,30 +515,34 @@ class World:
         """Change `vid` one lane to the left within this step, checking only for an immediate
         collision: the caller has checked the gaps (the CAV's merge gate); SUMO's lane changer
         would ask for its driver's secure gaps (tau x v) instead. Undone by `end_merge`."""
-        veh = self._ls.vehicle
-        if vid not in self._merging:
-            veh.setLaneChangeMode(vid, LANE_CHANGE_MODE_MERGE)
-            self._merging.add(vid)
-        veh.changeLane(vid, int(self.frame.lane[self.frame.row(vid)]) + 1, self.dt)
+        self._lane_changing(vid, merging=True)
+        self._ls.vehicle.changeLane(vid, int(self.frame.lane[self.frame.row(vid)]) + 1, self.dt)
 
     def end_merge(self, vid: str) -> None:
         """Back to SUMO's lane changing (or the held lane) after `merge_left`."""
-        if vid in self._merging:
-            self._merging.discard(vid)
-            self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_HOLD if vid in self._held else LANE_CHANGE_MODE_DEFAULT)
+        self._lane_changing(vid, merging=False)
 
     def hold_lane(self, vid: str, hold: bool = True) -> None:
         """Keep `vid` in its lane (only route-forced changes), as the paper assumes for
         selected mainline vehicles; hold=False restores SUMO's default lane changing. A merging
         vehicle (`merge_left`) keeps its merge mode; `end_merge` applies this one."""
-        if hold and vid not in self._held:
-            self._held.add(vid)
-            if vid not in self._merging:
-                self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_HOLD)
-        elif not hold and vid in self._held:
-            self._held.discard(vid)
-            if vid not in self._merging:
-                self._ls.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE_DEFAULT)
+        self._lane_changing(vid, held=hold)
+
+    def _lane_changing(self, vid: str, *, held: bool | None = None, merging: bool | None = None) -> None:
+        """Set a vehicle's lane-change flags (None: unchanged) and give SUMO the mode they imply:
+        merging > held > default. SUMO is told only when the mode changes."""
+        before = self._lane_change_mode(vid)
+        for flag, group in ((held, self._held), (merging, self._merging)):
+            if flag is not None:
+                (group.add if flag else group.discard)(vid)
+        after = self._lane_change_mode(vid)
+        if after != before:
+            self._ls.vehicle.setLaneChangeMode(vid, after)
+
+    def _lane_change_mode(self, vid: str) -> int:
+        if vid in self._merging:
+            return LANE_CHANGE_MODE_MERGE
+        return LANE_CHANGE_MODE_HOLD if vid in self._held else LANE_CHANGE_MODE_DEFAULT
 
     def set_meter(self, state: str) -> None:
         """Ramp meter signal: "G" green, "y" yellow, "r" red (one ramp link)."""

@@ -83,7 +83,8 @@ class AgentNode:
             self._pubs += [self._pub_ack, self._pub_act]
             self._subs.append(Subscriber(s, keys.sense(site, vid), self._on, expect=Sense, rejects=self.rejects))
             if self.lockstep:
-                self._subs.append(Subscriber(s, keys.tick(site, "act"), self._on_tick, expect=Tick, rejects=self.rejects))
+                # the act key carries only act ticks (the key check rejects any other phase)
+                self._subs.append(Subscriber(s, keys.tick(site, "act"), self._on, expect=Tick, rejects=self.rejects))
         self._token = s.liveliness().declare_token(keys.alive_agent(site, vid))
         if not self.pooled:
             self._worker = threading.Thread(target=self._run, name=f"agent-{vid}", daemon=True)
@@ -92,10 +93,6 @@ class AgentNode:
     # --- Zenoh callbacks hand over to the agent's own thread, in arrival order ------------------
     def _on(self, _key: str, msg) -> None:
         self._events.put(msg)
-
-    def _on_tick(self, _key: str, tick: Tick) -> None:
-        if tick.phase == "act":
-            self._events.put(tick)
 
     def _run(self) -> None:
         while not self.closed.is_set():
@@ -221,17 +218,15 @@ class PoolDriver:
         self._batch: SenseBatch | None = None
         self._pub_ack = Publisher(session, keys.ack(site, worker))
         self._pub_act = Publisher(session, keys.actions(site, worker))
+        def put(_key: str, msg: SenseBatch | Tick) -> None:  # the act key carries only act ticks
+            self._events.put(msg)
+
         self._subs = [
-            Subscriber(session, keys.senses(site, worker), lambda _k, m: self._events.put(m), expect=SenseBatch,
-                       rejects=self.rejects),
-            Subscriber(session, keys.tick(site, "act"), self._on_tick, expect=Tick, rejects=self.rejects),
+            Subscriber(session, keys.senses(site, worker), put, expect=SenseBatch, rejects=self.rejects),
+            Subscriber(session, keys.tick(site, "act"), put, expect=Tick, rejects=self.rejects),
         ]
         self._thread = threading.Thread(target=self._run, name=f"pool-{worker}", daemon=True)
         self._thread.start()
-
-    def _on_tick(self, _key: str, tick: Tick) -> None:
-        if tick.phase == "act":
-            self._events.put(tick)
 
     def _run(self) -> None:
         while (ev := self._events.get()) is not None:
