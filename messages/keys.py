@@ -12,7 +12,7 @@ Root `ecoramp/<site>`; one chunk per plane, then the kind, then the id where the
 | `ecoramp/<site>/sim/action/<vid>`       | `Action`         | agent -> harness            |
 | `ecoramp/<site>/sim/senses/<worker>`    | `SenseBatch`     | harness -> pool worker      |
 | `ecoramp/<site>/sim/actions/<worker>`   | `ActionBatch`    | pool worker -> harness      |
-| `ecoramp/<site>/clock/tick/<phase>`     | `Tick`           | harness -> RSU (decide), agents (act) |
+| `ecoramp/<site>/clock/tick/<phase>`     | `Tick`           | harness -> RSU (decide); RSU -> agents, harness (act) |
 | `ecoramp/<site>/clock/ack/<sender>`     | `Ack` (`AckBatch`) | any -> harness            |
 | `ecoramp/<site>/alive/agent/<vid>`      | liveliness token | agent                       |
 | `ecoramp/<site>/alive/rsu`              | liveliness token | RSU                         |

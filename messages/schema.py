@@ -196,8 +196,8 @@ class AccelCommand(_Message, frozen=True, kw_only=True, forbid_unknown_fields=Tr
 
 class Tick(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="tick"):
     """Lockstep clock, one publish per phase of a step on that phase's key: harness -> RSU on
-    `clock/tick/decide`, harness -> agents on `clock/tick/act`; the RSU answers its decide tick with
-    Tick(act, its command seqs) on `clock/ack/rsu`.
+    `clock/tick/decide`; the RSU answers with Tick(act, its command seqs) on `clock/tick/act`, to the
+    agents and the harness (the harness sends it only while the RSU is down or silent).
 
     expect: sender id (1..64 chars) -> the seq the receiver must have physically received from that
     sender before it acts in this phase (lets lockstep wait for in-flight messages). <= 1024 entries.

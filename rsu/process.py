@@ -7,7 +7,8 @@ announces groups and plans. It never crashes on a message it does not like: it c
 
 Lockstep (the harness drives it): on Tick(decide, expect) it waits until each expected BSM has
 physically arrived, delivers what the uplink model says is due at t_k, decides, publishes, and
-answers on clock/ack/rsu with Tick(act, expect={vid: command seq}) for the harness to relay.
+then sends the step's Tick(act, expect={vid: command seq}) on clock/tick/act itself: the agents act
+on it, and the harness learns from it that the RSU has answered (one hop less than a relay).
 Realtime: the same decision runs on its own timer, every `dt` of the wall-paced clock.
 """
 
@@ -148,7 +149,8 @@ class RsuNode:
         )
         # lockstep: the commands of a step go out as a burst; let Zenoh batch them (realtime keeps express)
         self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=not self.lockstep)
-        self._pub_ack = Publisher(session, keys.ack(site, "rsu"))
+        # lockstep: the RSU's answer to Tick(decide) is the step's Tick(act), straight to the agents
+        self._pub_act = Publisher(session, keys.tick(site, "act"))
         self._pub_group = Publisher(session, keys.group(site))
         self._pub_plan = Publisher(session, keys.plan(site))
         self._alive = session.liveliness().declare_subscriber(keys.all_alive_agents(site), self._on_alive, history=True)
@@ -250,7 +252,7 @@ class RsuNode:
                 self._wait_bsms(tick.expect)
                 w1 = time.perf_counter()
                 sent = self.decide(tick.sim_time, set(tick.expect))
-                self._pub_ack.put(Tick(step=tick.step, sim_time=tick.sim_time, phase="act", expect=sent))
+                self._pub_act.put(Tick(step=tick.step, sim_time=tick.sim_time, phase="act", expect=sent))
                 self._wall["wait_bsm"] += w1 - w0
                 self._wall["decide"] += time.perf_counter() - w1
         else:
@@ -300,7 +302,7 @@ class RsuNode:
             sub.close()
         self._alive.undeclare()
         self._token.undeclare()
-        for pub in (self._cmd, self._pub_ack, self._pub_group, self._pub_plan):
+        for pub in (self._cmd, self._pub_act, self._pub_group, self._pub_plan):
             pub.close()
         if self._decisions is not None:
             self._decisions.close()

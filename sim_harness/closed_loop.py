@@ -8,8 +8,10 @@ SUMO's safety checks on). A vehicle whose agent dies is handed back to SUMO's ow
 
 Lockstep step k (deterministic: nothing depends on when a message happens to arrive):
   1. Sense(k) to every agent            -> Ack(sense, bsm seq) from every agent
-  2. Tick(decide, expect=BSM seqs)      -> RSU's Tick(act, expect=command seqs)
-  3. Tick(act, expect=command seqs)     -> Action(k) from every agent
+  2. Tick(decide, expect=BSM seqs)      -> the RSU's commands, then its Tick(act, expect=command seqs)
+                                           straight to the agents (the harness sends Tick(act) with no
+                                           commands only while the RSU is down or silent)
+  3. on the step's first Tick(act)      -> Action(k) from every agent
   4. apply the actions, simulationStep.
 Pooled lockstep carries steps 1 and 3 in one SenseBatch / AckBatch / ActionBatch per pool worker.
 Realtime: Sense(k) to every agent, sleep to the step's wall deadline, apply the latest action of
@@ -279,6 +281,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self._subs = [
             Subscriber(s, keys.all_ack(self.site), self._on_ack, rejects=self.rejects),
             Subscriber(s, keys.all_action(self.site), self._on_action, expect=Action, rejects=self.rejects),
+            Subscriber(s, keys.tick(self.site, "act"), self._on_act_tick, expect=Tick, rejects=self.rejects),
         ]
         self._alive = s.liveliness().declare_subscriber(keys.all_alive(self.site), self._on_alive, history=True)
         self._subs.append(Subscriber(s, keys.all_actions(self.site), self._on_actions, expect=ActionBatch,
@@ -316,7 +319,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.kills: list[dict] = []
         self._rsu_killed_at: float | None = None
         # lockstep: wall s in each phase (sense: building the Senses -> all Acks in; decide: Tick(decide)
-        # -> the RSU's reply; act: Tick(act) -> all Actions in); the rest (applying the actions, SUMO,
+        # -> the RSU's Tick(act) seen; act: -> all Actions in); the rest (applying the actions, SUMO,
         # metrics, recording) is the harness's own
         self.phase_wall: dict[str, float] = defaultdict(float)
 
@@ -333,18 +336,21 @@ class OptimalControlStrategy(AgentDriven, Strategy):
 
     # --- Zenoh callbacks ----------------------------------------------------------------------
     def _on_ack(self, key: str, msg) -> None:
-        if not isinstance(msg, (Ack, AckBatch, Tick)):
+        if not isinstance(msg, (Ack, AckBatch)):
             self.rejects.add("unexpected_type")
             return
         with self.inbox.cv:
-            if isinstance(msg, Tick):  # the RSU's answer to decide: Tick(act, command seqs)
-                self.inbox.rsu_reply = msg
-            elif isinstance(msg, AckBatch):
+            if isinstance(msg, AckBatch):
                 for a in msg.acks:
                     if self._hosted_by(a.sender, msg.worker):
                         self.inbox.acks[a.sender] = a
             else:
                 self.inbox.acks[msg.sender] = msg
+            self.inbox.cv.notify_all()
+
+    def _on_act_tick(self, _key: str, tick: Tick) -> None:
+        with self.inbox.cv:  # the RSU's answer to decide, sent to the agents: Tick(act, command seqs)
+            self.inbox.rsu_reply = tick
             self.inbox.cv.notify_all()
 
     def _on_action(self, _key: str, act: Action) -> None:
@@ -490,24 +496,24 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 a = ib.acks[v]
                 self.bsm_seq[v] = a.seq
                 self.bsm_sent += a.n
-        # 2. the RSU decides (skipped while it is down: agents then fall back on their own)
-        expect_cmd: dict[str, int] = {}
+        # 2. the RSU decides and sends Tick(act) to the agents itself (while it is down or silent, the
+        #    harness sends Tick(act) without commands: agents then fall back on their own)
+        answered = False
         if ib.rsu_alive:
             with ib.cv:
                 ib.rsu_reply = None
             expect = {v: self.bsm_seq[v] for v in driven if self.bsm_seq.get(v, -1) >= 0}
             self._pub_tick["decide"].put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
-            got = ib.wait(lambda: (ib.rsu_reply is not None and ib.rsu_reply.step == k) or not ib.rsu_alive,
-                          PHASE_TIMEOUT_S)
-            if got and ib.rsu_reply is not None and ib.rsu_reply.step == k:
-                expect_cmd = dict(ib.rsu_reply.expect)
-            else:
+            answered = ib.wait(lambda: (ib.rsu_reply is not None and ib.rsu_reply.step == k) or not ib.rsu_alive,
+                               PHASE_TIMEOUT_S) and ib.rsu_reply is not None and ib.rsu_reply.step == k
+            if not answered:
                 self.counters["rsu_missed_steps"] += 1
         else:
             self.counters["rsu_down_steps"] += 1
         t2 = clk()
-        # 3. agents act
-        self._pub_tick["act"].put(Tick(step=k, sim_time=t, phase="act", expect=expect_cmd))
+        # 3. agents act (on the first Tick(act) of the step; a late one from the RSU is ignored)
+        if not answered:
+            self._pub_tick["act"].put(Tick(step=k, sim_time=t, phase="act", expect={}))
         self._await("act", lambda: all(_answered(ib.actions.get(v), k) or v not in self.driven or v in ib.lost
                                        for v in driven), world, driven, k)
         with ib.cv:

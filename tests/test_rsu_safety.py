@@ -107,7 +107,7 @@ def test_leader_floor_is_the_least_leader_acceleration_the_follower_survives(x):
     floor = leader_accel_floor(gap, vf, vl, af, g_star, DT, B, 0.1)
     ok = lambda a: _h_next(gap, vf, vl, a, af, g_star) >= c  # noqa: E731
     lo = -vl / DT  # the leader stops within the step below this
-    if ok(lo):
+    if _h_next(gap, vf, vl, lo, af, g_star) >= c - 1e-12:  # (to round-off: both at rest, h = 0 exactly)
         assert floor <= lo + 1e-6
         return
     ref = _bisect(lambda a: not ok(a), lo, 1e4)

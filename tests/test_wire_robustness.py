@@ -186,6 +186,7 @@ class Wire:
         self.alive: set[str] = set()
         self._subs = [
             session.declare_subscriber(f"{ROOT}/clock/ack/*", self._on),
+            session.declare_subscriber(f"{ROOT}/clock/tick/act", self._on),
             session.declare_subscriber(f"{ROOT}/sim/action/*", self._on),
             session.declare_subscriber(f"{ROOT}/sim/actions/*", self._on),
             session.declare_subscriber(f"{ROOT}/v2x/bsm/*", self._on),
@@ -330,7 +331,7 @@ def test_rsu_rejects_and_counts_garbage_and_keeps_answering_ticks(wire, tmp_path
             for vid, (origin, s0, v) in plausible.items():
                 wire.put(f"{ROOT}/v2x/bsm/{vid}", pack(bsm_map(vid, step, t, origin=origin, s=s0 + v * t, speed=v)))
             wire.put(f"{ROOT}/clock/tick/decide", pack(tick_map(step, t, "decide", {v: step for v in vids})))
-            reply = wire.wait_reply(f"{ROOT}/clock/ack/rsu", lambda m, k=step: m.get("step") == k)
+            reply = wire.wait_reply(f"{ROOT}/clock/tick/act", lambda m, k=step: m.get("step") == k)
             assert reply["t"] == "tick" and reply["phase"] == "act" and reply["sim_time"] == t
             assert rsu.poll() is None
         time.sleep(0.5)  # the last garbage callbacks finish before the lifeline closes
@@ -380,9 +381,12 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
             act = wire.wait_reply(act_key, lambda m, k=step: m.get("step") == k)
             assert act["t"] == "action" and act["mode"] == "commanded" and act["cmd_seq"] == 0
             assert act["accel"] == -1.0 and act["cmd_age_s"] == pytest.approx(t)
+            # a second Tick(act) of the step (the harness's, after a late RSU) is not acted on again
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(step, t, "act", {})))
             assert agent.poll() is None
         time.sleep(0.5)
         assert _finish(agent) == 0, log.read_text()[-2000:]
+    assert sorted(m["step"] for k, m in wire.got if k == act_key) == [0, 1, 2]
     lines = [json.loads(x) for x in stats_file.read_text().splitlines()]
     assert len(lines) == 1 and lines[0]["vid"] == vid
     st = lines[0]
@@ -474,9 +478,11 @@ def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wir
             first, second = acts["actions"]
             assert first["mode"] == "commanded" and first["cmd_seq"] == 0 and first["accel"] == -1.0
             assert second["mode"] != "commanded" and second["cmd_seq"] == -1
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(step, t, "act", {})))  # a late second one: ignored
             assert pool.poll() is None
         time.sleep(0.5)
         assert _finish(pool) == 0, log.read_text()[-2000:]
+    assert sorted(m["step"] for k, m in wire.got if k == f"{ROOT}/sim/actions/{worker}") == [0, 1, 2]
     lines = {x.get("vid", x.get("pool")): x for x in map(json.loads, stats_file.read_text().splitlines())}
     assert set(lines) == {*vids, worker}
     assert lines[worker]["rejected_by_reason"] == dict(expected)

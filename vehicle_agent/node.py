@@ -5,9 +5,10 @@ publishes `v2x/bsm/<vid>` (uplink), reads `v2x/cmd/<vid>` (downlink, impaired he
 publishes `sim/action/<vid>` and `clock/ack/<vid>`, and holds the liveliness token
 `alive/agent/<vid>` while it lives.
 
-Lockstep, per step k: Sense(k) -> publish the BSM if due, Ack(sense, seq). Tick(act, expect) ->
-wait until the expected command seq has physically arrived, deliver what the downlink model says
-is due at t_k, decide, publish Action(k). In a pool worker (lockstep) the `PoolDriver` carries
+Lockstep, per step k: Sense(k) -> publish the BSM if due, Ack(sense, seq). Tick(act, expect) (the
+RSU's; the harness's while the RSU is down; a second one of the step is ignored) -> wait until the
+expected command seq has physically arrived, deliver what the downlink model says is due at t_k,
+decide, publish Action(k). In a pool worker (lockstep) the `PoolDriver` carries
 Sense, Ack and Action for all the worker's agents in one batch each.
 Realtime: every Sense is a control period: BSM if due, deliver due commands, decide, Action -- the
 harness applies whatever action it has at its step; a command that becomes due in between is
@@ -60,6 +61,7 @@ class AgentNode:
         self.missing_cmds = 0
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._sense: Sense | None = None
+        self._acted = -1  # the last step acted on (lockstep)
         self._bsm_seq = -1
         self._msg_cnt = 0
         self._temp_id = j2735.temp_id(cfg.vid, seed)
@@ -130,6 +132,9 @@ class AgentNode:
             self._act(sense.step, None)
 
     def _handle_act(self, tick: Tick) -> None:
+        if tick.step <= self._acted:
+            return  # the step's first Tick(act) counts (the RSU's, or the harness's when the RSU was silent)
+        self._acted = tick.step
         self._put_action(self.act_step(tick))
 
     # --- lockstep phases (called on the agent's thread, or by its pool worker's driver) ---------
@@ -216,6 +221,7 @@ class PoolDriver:
         self.rejects = RejectCounter()
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._batch: SenseBatch | None = None
+        self._acted = -1  # the last step acted on
         self._pub_ack = Publisher(session, keys.ack(site, worker))
         self._pub_act = Publisher(session, keys.actions(site, worker))
         def put(_key: str, msg: SenseBatch | Tick) -> None:  # the act key carries only act ticks
@@ -249,8 +255,9 @@ class PoolDriver:
 
     def _act(self, tick: Tick) -> None:
         batch = self._batch
-        if batch is None or batch.step != tick.step:
-            return  # no agent of this worker sensed this step
+        if batch is None or batch.step != tick.step or tick.step <= self._acted:
+            return  # no agent of this worker sensed this step, or it acted on the step's first Tick(act)
+        self._acted = tick.step
         acts = []
         deadline = time.monotonic() + LOCKSTEP_WAIT_S  # one wait for the batch, as agents in parallel would
         for s in batch.senses:
