@@ -831,6 +831,12 @@ def _valid_obs(o: object) -> bool:
     if o.origin not in ("main", "ramp"):
         return False
     vals = (o.s, o.v, o.a, o.t, o.length)
-    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in vals):
+    if not all(map(_finite_number, vals)):
         return False
     return o.v >= 0 and o.length >= 0 and isinstance(o.lane, int)
+
+
+def _finite_number(x: object) -> bool:
+    if x.__class__ is float:  # what decoded BSMs carry: one check, not three
+        return math.isfinite(x)
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)

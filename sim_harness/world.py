@@ -520,13 +520,15 @@ class World:
 
     def end_merge(self, vid: str) -> None:
         """Back to SUMO's lane changing (or the held lane) after `merge_left`."""
-        self._lane_changing(vid, merging=False)
+        if vid in self._merging:  # called for every driven vehicle every step: skip the no-op
+            self._lane_changing(vid, merging=False)
 
     def hold_lane(self, vid: str, hold: bool = True) -> None:
         """Keep `vid` in its lane (only route-forced changes), as the paper assumes for
         selected mainline vehicles; hold=False restores SUMO's default lane changing. A merging
         vehicle (`merge_left`) keeps its merge mode; `end_merge` applies this one."""
-        self._lane_changing(vid, held=hold)
+        if (vid in self._held) != hold:
+            self._lane_changing(vid, held=hold)
 
     def _lane_changing(self, vid: str, *, held: bool | None = None, merging: bool | None = None) -> None:
         """Set a vehicle's lane-change flags (None: unchanged) and give SUMO the mode they imply:

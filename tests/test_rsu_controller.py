@@ -162,6 +162,19 @@ def test_malformed_observations_are_counted_not_fatal():
     assert out.commands == {} and ctl.stats()["rejected_obs"] == 3
 
 
+@pytest.mark.parametrize("field", ["s", "v", "a", "t", "length"])
+@pytest.mark.parametrize("value, ok", [
+    (12.5, True), (12, True), (np.float64(12.5), True),
+    (float("nan"), False), (float("inf"), False), (-float("inf"), False),
+    (True, False), ("12.5", False), (None, False), (complex(1, 0), False),
+])
+def test_every_number_of_an_observation_must_be_a_finite_real(field, value, ok):
+    good = dict(vid="m1", origin="main", s=-300.0, v=20.0, a=0.0, lane=0, t=0.0, length=5.0)
+    ctl = RampController()
+    ctl.step(0.0, {"m1": VehicleObs(**{**good, field: value})})
+    assert ctl.stats()["rejected_obs"] == (0 if ok else 1)
+
+
 def test_zones_eq4_and_ramp_leader():
     # eq. 4: (q_main / q_sug) n / d_main
     assert main_buffer_length(0.4, 0.1, 2, 0.0125, cap=5000) == pytest.approx(640.0)
