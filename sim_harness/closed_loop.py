@@ -118,6 +118,7 @@ class _Inbox:
         self.acks: dict[str, Ack] = {}
         self.actions: dict[str, Action] = {}
         self.rsu_reply: Tick | None = None
+        self.deciding = -1  # the step whose Tick(act) from the RSU is awaited
         self.alive: set[str] = set()
         self.lost: dict[str, float] = {}  # vid -> wall time the DELETE was seen
         self.rsu_alive = False
@@ -351,9 +352,10 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.inbox.cv.notify_all()
 
     def _on_act_tick(self, _key: str, tick: Tick) -> None:
-        with self.inbox.cv:  # the RSU's answer to decide, sent to the agents: Tick(act, command seqs)
-            self.inbox.rsu_reply = tick
-            self.inbox.cv.notify_all()
+        with self.inbox.cv:  # the RSU's answer to this step's decide, sent to the agents
+            if tick.step == self.inbox.deciding:  # a late one, of an earlier step, must not count now
+                self.inbox.rsu_reply = tick
+                self.inbox.cv.notify_all()
 
     def _on_action(self, _key: str, act: Action) -> None:
         with self.inbox.cv:
@@ -503,11 +505,11 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         answered = False
         if ib.rsu_alive:
             with ib.cv:
-                ib.rsu_reply = None
+                ib.rsu_reply, ib.deciding = None, k
             expect = {v: self.bsm_seq[v] for v in driven if self.bsm_seq.get(v, -1) >= 0}
             self._pub_tick["decide"].put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
-            answered = ib.wait(lambda: (ib.rsu_reply is not None and ib.rsu_reply.step == k) or not ib.rsu_alive,
-                               PHASE_TIMEOUT_S) and ib.rsu_reply is not None and ib.rsu_reply.step == k
+            answered = ib.wait(lambda: ib.rsu_reply is not None or not ib.rsu_alive,
+                               PHASE_TIMEOUT_S) and ib.rsu_reply is not None
             if not answered:
                 self.counters["rsu_missed_steps"] += 1
         else:
