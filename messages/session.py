@@ -151,7 +151,9 @@ def open_session(
 
 
 class Router:
-    """An in-process Zenoh router (e.g. inside the RSU process); `endpoint` is what clients connect to.
+    """An in-process Zenoh router (the harness hosts the site's); `endpoint` is what clients connect
+    to. `session` is a full session: its owner may publish and subscribe on it (no loopback hop),
+    and `close()` closes it.
 
     Without `listen` it binds `tcp/127.0.0.1:<free port>`, retrying on a new port if another
     process took that port first. Use as a context manager, or call `close()`.

@@ -12,7 +12,9 @@ Lockstep step k (deterministic: nothing depends on when a message happens to arr
   2. Tick(decide, expect=BSM seqs)      -> the RSU's commands, then its Tick(act, expect=command seqs)
                                            straight to the agents (the harness sends Tick(act) with no
                                            commands only while the RSU is down or silent)
-  3. on the step's first Tick(act)      -> Action(k) from every agent
+  3. on the step's first Tick(act)      -> Action(k) from every agent (should the RSU answer after the
+                                           harness gave up, an agent may act on either tick of that
+                                           step; such steps count as rsu_missed_steps)
   4. apply the actions, simulationStep.
 Pooled lockstep carries steps 1 and 3 in one SenseBatch / AckBatch / ActionBatch per pool worker.
 Realtime: Sense(k) to every agent, sleep to the step's wall deadline, apply the latest action of
@@ -510,6 +512,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._pub_tick["decide"].put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
             answered = ib.wait(lambda: ib.rsu_reply is not None or not ib.rsu_alive,
                                PHASE_TIMEOUT_S) and ib.rsu_reply is not None
+            with ib.cv:
+                ib.deciding = -1  # nothing more answers this step (not even our own Tick(act) below)
             if not answered:
                 self.counters["rsu_missed_steps"] += 1
         else:
@@ -628,17 +632,21 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         if getattr(self, "rsu", None) is not None:
             stop_process(self.rsu)
             self._rsu_log.close()
-        for sub in getattr(self, "_subs", []):
-            sub.close()
-        if getattr(self, "session", None) is not None:
-            self._alive.undeclare()
-            self._token.undeclare()
-            for pub in self._pub_tick.values():
-                pub.close()
-            self._pub_sense.close()
-            self._pub_senses.close()
-        if getattr(self, "router", None) is not None:
-            self.router.close()
+        try:
+            for sub in getattr(self, "_subs", []):
+                sub.close()
+            if getattr(self, "session", None) is not None:  # (a start that failed half-way has only some)
+                for token in (getattr(self, "_alive", None), getattr(self, "_token", None)):
+                    if token is not None:
+                        token.undeclare()
+                pubs = [*getattr(self, "_pub_tick", {}).values(), getattr(self, "_pub_sense", None),
+                        getattr(self, "_pub_senses", None)]
+                for pub in pubs:
+                    if pub is not None:
+                        pub.close()
+        finally:  # a start that failed half-way must not keep the router's port
+            if getattr(self, "router", None) is not None:
+                self.router.close()
 
 
 def sense_message(k: int, t: float, st) -> Sense:

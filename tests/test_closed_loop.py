@@ -286,17 +286,3 @@ def test_full_scenario1_is_safe_and_inflow_follows_q_suggested(tmp_path):
     for ph in s["ramp"]["inflow_by_phase"]:
         assert 0.85 <= ph["achieved_ratio"] <= 1.15, ph
 
-
-def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
-    """The harness learns that the RSU has decided from the RSU's Tick(act) to the agents; a late one
-    of an earlier step (after the harness gave up on it and sent its own) must not answer the next."""
-    from messages.schema import Tick
-    from sim_harness.closed_loop import OptimalControlStrategy, _Inbox
-
-    h = object.__new__(OptimalControlStrategy)  # the callback alone, no processes
-    h.inbox = _Inbox()
-    h.inbox.deciding = 8
-    h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=7, sim_time=0.7, phase="act", expect={"m1": 3}))
-    assert h.inbox.rsu_reply is None
-    h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=8, sim_time=0.8, phase="act", expect={"m1": 4}))
-    assert h.inbox.rsu_reply is not None and h.inbox.rsu_reply.step == 8

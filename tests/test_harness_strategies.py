@@ -124,3 +124,18 @@ def test_strategy_loading_and_options():
     with pytest.raises(UserError):
         S.resolve_options(S.RampMetering, "ramp_metering", {"rate_veh_h": "fast"})
     assert S.resolve_options(S.RampMetering, "ramp_metering", {"rate_veh_h": "450"}) == {"rate_veh_h": 450.0}
+
+
+def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
+    """The harness learns that the RSU has decided from the RSU's Tick(act) to the agents; a late one
+    of an earlier step (after the harness gave up on it and sent its own) must not answer the next."""
+    from messages.schema import Tick
+    from sim_harness.closed_loop import OptimalControlStrategy, _Inbox
+
+    h = object.__new__(OptimalControlStrategy)  # the callback alone, no processes
+    h.inbox = _Inbox()
+    h.inbox.deciding = 8
+    h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=7, sim_time=0.7, phase="act", expect={"m1": 3}))
+    assert h.inbox.rsu_reply is None
+    h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=8, sim_time=0.8, phase="act", expect={"m1": 4}))
+    assert h.inbox.rsu_reply is not None and h.inbox.rsu_reply.step == 8

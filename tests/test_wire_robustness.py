@@ -364,6 +364,8 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
             expected += wire.put_all(cmd_key, cmd_garbage(vid, other, rng))
             expected += wire.put_all(sense_key, sense_garbage(vid, other, rng))
             expected += wire.put_all(f"{ROOT}/clock/tick/act", tick_garbage("act"))
+            # a valid Tick(act) of a step it never sensed: ignored, and the real one still counts
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(10**6 + step, 1e5, "act", {})))
             wire.delete(cmd_key)
             expected["delete"] += 1
             # it still answers its sensing with an Ack and a BSM
@@ -459,6 +461,7 @@ def test_pool_worker_rejects_and_counts_garbage_and_keeps_driving_its_agents(wir
             t = round(0.1 * step, 1)
             expected += wire.put_all(senses_key, senses_garbage(worker, vids[0], rng))
             expected += wire.put_all(f"{ROOT}/clock/tick/act", tick_garbage("act"))
+            wire.put(f"{ROOT}/clock/tick/act", pack(tick_map(10**6 + step, 1e5, "act", {})))  # not sensed: ignored
             batch = {"t": "senses", "v": 1, "step": step, "sim_time": t, "worker": worker,
                      "senses": [sense_map(v, step, t) for v in vids]}
             wire.put(senses_key, pack(batch))

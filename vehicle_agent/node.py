@@ -132,8 +132,8 @@ class AgentNode:
             self._act(sense.step, None)
 
     def _handle_act(self, tick: Tick) -> None:
-        if tick.step <= self._acted:
-            return  # the step's first Tick(act) counts (the RSU's, or the harness's when the RSU was silent)
+        if self._sense is None or tick.step != self._sense.step or tick.step <= self._acted:
+            return  # only the first Tick(act) of the step sensed counts (the RSU's, or the harness's)
         self._acted = tick.step
         self._put_action(self.act_step(tick))
 
