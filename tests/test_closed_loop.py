@@ -214,9 +214,11 @@ def test_killed_agent_is_noticed_and_the_run_goes_on(tmp_path):
     assert (victim[victim["t"] > r["kills"][0]["t"] + 0.5]["mode"] == "sumo").all()
 
 
-@pytest.mark.slow
-def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path):
-    s = run(tmp_path, 60.0, "kill_rsu_at=25", "restart_rsu_after=5")
+@pytest.mark.parametrize("placement", ["pooled", pytest.param("process", marks=pytest.mark.slow)])
+def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path, placement):
+    """While the RSU is down the harness sends Tick(act) itself (agents fall back); the restarted RSU
+    sends it again and commands resume."""
+    s = run(tmp_path, 60.0, "kill_rsu_at=25", "restart_rsu_after=5", f"placement={placement}")
     r = s["robustness"]
     assert r["rsu_restarts"] == 1 and r["rsu_down_steps"] > 0
     traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
