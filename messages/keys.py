@@ -31,13 +31,13 @@ characters, and not starting with `@` (`schema.ID_PATTERN`).
 from __future__ import annotations
 
 import re
-from typing import NamedTuple
+from typing import NamedTuple, get_args
 
 from messages.errors import UserError
-from messages.schema import ID_PATTERN, ID_TEXT, TAGS, Message
+from messages.schema import ID_PATTERN, ID_TEXT, TAGS, Message, Phase
 
 ROOT = "ecoramp"
-PHASES = ("sense", "decide", "act")  # the lockstep phases (`Tick.phase`), one clock key each
+PHASES: tuple[str, ...] = get_args(Phase)  # the lockstep phases (`Tick.phase`), one clock key each
 DEFAULT_SITE = "sr91"  # SR-91 E at Serfas Club Dr, the paper's test site
 
 _ID = re.compile(ID_PATTERN)

@@ -78,6 +78,7 @@ Accel = Annotated[float, Meta(ge=-j2735.ACCEL_MAX, le=j2735.ACCEL_MAX)]
 Length = Annotated[float, Meta(ge=0.0, le=j2735.LENGTH_MAX)]  # 0 = unavailable (J2735)
 Width = Annotated[float, Meta(ge=0.0, le=j2735.WIDTH_MAX)]  # 0 = unavailable (J2735)
 Origin = Literal["main", "ramp"]
+Phase = Literal["sense", "decide", "act"]  # the lockstep phases of a step
 
 
 # Set by messages.codec around msgspec decoding: msgspec has then enforced every field constraint
@@ -205,7 +206,7 @@ class Tick(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag=
 
     step: Step
     sim_time: SimTime
-    phase: Literal["sense", "decide", "act"]
+    phase: Phase
     expect: Annotated[dict[SenderKey, Seq], Meta(max_length=EXPECT_MAX)]
 
 
@@ -247,7 +248,7 @@ class Ack(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="
     """
 
     step: Step
-    phase: Literal["sense", "decide", "act"]
+    phase: Phase
     sender: Id
     seq: OptSeq
     n: Annotated[int, Meta(ge=0, le=SEQ_MAX)]
@@ -315,7 +316,7 @@ class AckBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, ta
 
     _items, _item_id = "acks", "sender"
     step: Step
-    phase: Literal["sense", "decide", "act"]
+    phase: Phase
     worker: Id
     acks: Annotated[list[Ack], Meta(max_length=BATCH_MAX)]
 

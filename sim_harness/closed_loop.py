@@ -119,7 +119,7 @@ class _Inbox:
         self.cv = threading.Condition()
         self.acks: dict[str, Ack] = {}
         self.actions: dict[str, Action] = {}
-        self.rsu_reply: Tick | None = None
+        self.rsu_answered = False  # the RSU's Tick(act) of step `deciding` has arrived
         self.deciding = -1  # the step whose Tick(act) from the RSU is awaited
         self.alive: set[str] = set()
         self.lost: dict[str, float] = {}  # vid -> wall time the DELETE was seen
@@ -356,7 +356,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     def _on_act_tick(self, _key: str, tick: Tick) -> None:
         with self.inbox.cv:  # the RSU's answer to this step's decide, sent to the agents
             if tick.step == self.inbox.deciding:  # a late one, of an earlier step, must not count now
-                self.inbox.rsu_reply = tick
+                self.inbox.rsu_answered = True
                 self.inbox.cv.notify_all()
 
     def _on_action(self, _key: str, act: Action) -> None:
@@ -507,11 +507,10 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         answered = False
         if ib.rsu_alive:
             with ib.cv:
-                ib.rsu_reply, ib.deciding = None, k
+                ib.rsu_answered, ib.deciding = False, k
             expect = {v: self.bsm_seq[v] for v in driven if self.bsm_seq.get(v, -1) >= 0}
             self._pub_tick["decide"].put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
-            answered = ib.wait(lambda: ib.rsu_reply is not None or not ib.rsu_alive,
-                               PHASE_TIMEOUT_S) and ib.rsu_reply is not None
+            answered = ib.wait(lambda: ib.rsu_answered or not ib.rsu_alive, PHASE_TIMEOUT_S) and ib.rsu_answered
             with ib.cv:
                 ib.deciding = -1  # nothing more answers this step (not even our own Tick(act) below)
             if not answered:
@@ -580,7 +579,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         return {
             "run": {"clock": self.run.options["clock"], "placement": self.run.options["placement"],
                     "agents_spawned": self.spawner.spawned, "router": self.endpoint,
-                    "phase_wall_s": {**{ph: round(self.phase_wall[ph], 3) for ph in ("sense", "decide", "act")},
+                    "phase_wall_s": {**{ph: round(self.phase_wall[ph], 3) for ph in keys.PHASES},
                                      "rsu": rsu.get("decide_wall_s")} if self.lockstep else None},
             "v2x": {
                 "bsm_sent": self.bsm_sent if self.lockstep else sum(a.get("uplink", {}).get("sent", 0) for a in agents),

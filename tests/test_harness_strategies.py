@@ -136,6 +136,6 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     h.inbox = _Inbox()
     h.inbox.deciding = 8
     h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=7, sim_time=0.7, phase="act", expect={"m1": 3}))
-    assert h.inbox.rsu_reply is None
+    assert not h.inbox.rsu_answered
     h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=8, sim_time=0.8, phase="act", expect={"m1": 4}))
-    assert h.inbox.rsu_reply is not None and h.inbox.rsu_reply.step == 8
+    assert h.inbox.rsu_answered
