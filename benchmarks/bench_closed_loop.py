@@ -481,6 +481,7 @@ def one_run(name: str, strategy: str, options: dict, a: argparse.Namespace, tmp:
         "collisions": s["safety"]["collisions"], "partial": r["partial"],
         "loadavg_1min_start": round(load0, 2), "loadavg_1min_end": round(os.getloadavg()[0], 2),
         "max_vehicles": _max_vehicles(out),
+        "rsu_compute_ms": s["control"].get("compute_ms"),  # every RSU decision's wall time, whole run
         # of all the machine's CPU time during the run: busy in total, and used by other jobs
         "machine_busy_pct": round(100 * busy_cpu / machine_cpu, 1) if machine_cpu else None,
         "others_cpu_pct": round(100 * max(0.0, busy_cpu - cpu - helper_cpu) / machine_cpu, 1) if machine_cpu else None,
@@ -865,6 +866,10 @@ def _print(res: dict) -> None:
         print(f"\nrealtime (pooled, speed 1), sim window {L['window_sim_s']}: {L['periods']} periods, agents per period "
               f"min {ap['min']} p50 {ap['p50']} max {ap['max']}; {L['commands']} commands "
               f"({L['commands_unmatched']} unmatched); overruns {rt['realtime_overruns']}")
+        cm = rt.get("rsu_compute_ms") or {}
+        if cm.get("n"):
+            print(f"RSU decision ms (whole run): p50 {cm['p50']} p99 {cm['p99']} max {cm['max']}, "
+                  f"{cm['over_period']} of {cm['n']} longer than the control period")
         _print_latency(L)
     rig = res.get("rig")
     if rig:

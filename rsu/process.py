@@ -61,6 +61,7 @@ class RsuCore:
         self.demand = conf.get("demand") or []  # [{"t0","t1","q_main_per_lane","q_suggested"}] veh/s
         self.table = VehicleTable()
         self.stats = {"cmd_sent": 0, "release_sent": 0}
+        self.compute_s: list[float] = []  # wall s per decide (telemetry: nothing decides on it)
         self._cmd_seq: dict[str, int] = {}
         self._commanded: set[str] = set()
         self._gone: set[str] = set()
@@ -79,6 +80,23 @@ class RsuCore:
 
     def decide(self, t: float, live: set[str] | None) -> tuple[list[AccelCommand], list[object]]:
         """One control period at sim time t: the commands to send, in vid order, and the events."""
+        w0 = time.perf_counter()
+        try:
+            return self._decide(t, live)
+        finally:
+            self.compute_s.append(time.perf_counter() - w0)
+
+    def compute_stats(self) -> dict:
+        """Wall time of the decisions (ms) and how many took longer than the control period: in a
+        realtime run those are late; a lockstep run shows what realtime would face on this machine."""
+        ms = np.asarray(self.compute_s) * 1000.0
+        if not ms.size:
+            return {"n": 0}
+        return {"n": int(ms.size), "p50": round(float(np.percentile(ms, 50)), 3),
+                "p99": round(float(np.percentile(ms, 99)), 3), "max": round(float(ms.max()), 3),
+                "over_period": int(np.count_nonzero(ms > self.dt * 1000.0))}
+
+    def _decide(self, t: float, live: set[str] | None) -> tuple[list[AccelCommand], list[object]]:
         if live is not None:  # lockstep: the harness's live set is the deterministic presence signal
             for vid in self.table.vids():
                 if vid not in live:
@@ -293,6 +311,7 @@ class RsuNode:
             "aoi_p50_ms": _ms(_quantile(ages, 0.5)),
             "aoi_p99_ms": _ms(_quantile(ages, 0.99)),
             "decide_wall_s": {k: round(v, 3) for k, v in self._wall.items()} if self.lockstep else None,
+            "compute_ms": self.core.compute_stats(),
         }
 
     def close(self) -> None:

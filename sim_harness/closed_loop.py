@@ -606,6 +606,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 "unsatisfiable": ctrl.get("unsatisfiable", 0),
                 "search_ms_mean": ctrl.get("search_ms_mean"),
                 "search_ms_max": ctrl.get("search_ms_max"),
+                "compute_ms": rsu.get("compute_ms"),
                 **self.driving_counts(),
                 "policy": self.run.options["policy"],
             },

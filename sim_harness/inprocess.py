@@ -112,6 +112,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
             "control": {
                 "groups": ctrl.get("groups", 0), "decisions": ctrl.get("decisions", 0),
                 "replans": ctrl.get("replans", 0), "unsatisfiable": ctrl.get("unsatisfiable", 0),
+                "compute_ms": self.rsu.compute_stats(),
                 **self.driving_counts(),
                 "policy": self.run.options["policy"],
             },

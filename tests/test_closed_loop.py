@@ -61,6 +61,9 @@ def test_ideal_channel_counts_agree_and_nothing_is_lost(ideal):
     assert v["cmd_age_p99_ms"] == 0.0  # lockstep, no delay: a command is applied in its own step
     assert s["control"]["fallback_steps"] == 0
     assert s["control"]["groups"] >= 1 and s["control"]["decisions"] >= 1
+    cm = s["control"]["compute_ms"]  # the RSU decided once per lockstep step, and timed each decision
+    assert cm["n"] == s["run"]["steps"]
+    assert 0.0 <= cm["p50"] <= cm["p99"] <= cm["max"] and 0 <= cm["over_period"] <= cm["n"]
 
 
 def test_ideal_run_has_no_collision_and_bounded_commands(ideal):
@@ -189,6 +192,7 @@ def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     assert v["cmd_received"] == v["cmd_delivered"] >= 0.99 * v["cmd_sent"] > 100
     assert c["decisions"] >= 1 and c["commanded_steps"] > 500
     assert c["fallback_steps"] <= 0.05 * c["commanded_steps"]
+    assert 0 < c["compute_ms"]["n"] <= s["run"]["steps"] + 5  # one decision per BSM period, timed
     assert v["cmd_age_p99_ms"] < 300.0  # the agents' command timeout
     assert r["realtime_overruns"] <= 0.05 * s["run"]["steps"]
 

@@ -210,3 +210,17 @@ def test_config_errors_name_the_field():
         ctl.step(float("inf"), {})
     msg = str(pytest.raises(ParameterError, ControlConfig.from_dict, {"weights": {"r_main": -1}}).value)
     assert "\n" not in msg and "r_main" in msg and "> 0" in msg
+
+
+def test_rsu_core_times_every_decision_and_counts_those_over_the_period():
+    from rsu.process import RsuCore
+
+    core = RsuCore({})
+    assert core.compute_stats() == {"n": 0}
+    for k in range(5):
+        core.decide(k * core.dt, set())
+    st = core.compute_stats()
+    assert st["n"] == 5 and 0.0 <= st["p50"] <= st["p99"] <= st["max"]
+    # the period is dt = 0.1 s: 50 ms is on time, 150 and 200 ms are late (percentiles by hand)
+    core.compute_s = [0.05, 0.15, 0.2]
+    assert core.compute_stats() == {"n": 3, "p50": 150.0, "p99": 199.0, "max": 200.0, "over_period": 2}
