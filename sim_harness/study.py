@@ -129,6 +129,8 @@ METRICS: dict[str, str] = {
     "cmd_delivered_ratio": "commands delivered / commands sent",
     "cmd_late": "commands that arrived after their validity",
     "fallback_share": "fallback steps / (commanded + fallback + autonomous) vehicle-steps",
+    "rsu_compute_p99_ms": "RSU decision wall time, 99th percentile (ms)",
+    "rsu_over_period": "RSU decisions longer than the control period (late in realtime)",
     "mobility_vs_ideal_pct": "overall mobility change vs the ideal run, same strategy and seed (%)",
     "fuel_vs_ideal_pct": "overall mpg change vs the ideal run, same strategy and seed (%)",
     "wall_s": "wall time of the run (s)",
@@ -851,6 +853,7 @@ def run_metrics(summary: dict) -> dict[str, float | None]:
         return a / b if a is not None and b else None
 
     steps = sum(int(ctl.get(k) or 0) for k in ("commanded_steps", "fallback_steps", "autonomous_steps"))
+    cm = ctl.get("compute_ms") or {}
     g = lambda sec, k: _num_or_none(m.get(sec, {}).get(k))  # noqa: E731
     return {
         "mobility_mph": g("overall", "mobility_mph"), "fuel_mpg": g("overall", "fuel_mpg"),
@@ -871,6 +874,8 @@ def run_metrics(summary: dict) -> dict[str, float | None]:
         "cmd_delivered_ratio": ratio("cmd_delivered", "cmd_sent"),
         "cmd_late": _num_or_none(v2x.get("cmd_late")),
         "fallback_share": (int(ctl.get("fallback_steps") or 0) / steps) if steps else None,
+        "rsu_compute_p99_ms": _num_or_none(cm.get("p99")),
+        "rsu_over_period": _num_or_none(cm.get("over_period")),
         "mobility_vs_ideal_pct": None, "fuel_vs_ideal_pct": None,
         "wall_s": _num_or_none(r.get("wall_s")),
     }

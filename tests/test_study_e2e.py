@@ -141,6 +141,7 @@ def test_results_agree_with_each_runs_summary(resumed):
         steps = c["commanded_steps"] + c["fallback_steps"] + c["autonomous_steps"]
         assert row["fallback_share"] == pytest.approx(c["fallback_steps"] / steps)
         assert (row["cmd_age_p99_ms"], row["aoi_p50_ms"]) == (v["cmd_age_p99_ms"], v["aoi_p50_ms"])
+        assert (row["rsu_compute_p99_ms"], row["rsu_over_period"]) == (c["compute_ms"]["p99"], c["compute_ms"]["over_period"])
         # the impairment reached the run: 200 ms one-way -> every applied command is >= 200 ms old
         lat = v["impairment"]["downlink"]["latency_s"] * 1000.0
         assert lat == row["latency_ms"]

@@ -93,7 +93,8 @@ def _summary(mob, mpg, gvc, col, *, v2x=True):
     if v2x:
         s["v2x"] = {"bsm_sent": 200, "bsm_delivered": 150, "cmd_sent": 40, "cmd_delivered": 30, "cmd_late": 2,
                     "cmd_age_p50_ms": 10.0, "cmd_age_p99_ms": 20.0, "aoi_p50_ms": 5.0, "aoi_p99_ms": 9.0}
-        s["control"] = {"commanded_steps": 60, "fallback_steps": 30, "autonomous_steps": 10}
+        s["control"] = {"commanded_steps": 60, "fallback_steps": 30, "autonomous_steps": 10,
+                        "compute_ms": {"n": 100, "p50": 1.0, "p99": 40.0, "max": 150.0, "over_period": 3}}
     return s
 
 
@@ -131,10 +132,12 @@ def test_rows_metrics_and_flags(synthetic):
     for r in oc:
         assert r["bsm_delivered_ratio"] == 0.75 and r["cmd_delivered_ratio"] == 0.75
         assert r["fallback_share"] == 0.3
+        assert r["rsu_compute_p99_ms"] == 40.0 and r["rsu_over_period"] == 3
         ideal = IDEAL[r["seed"]][0]
         assert r["mobility_vs_ideal_pct"] == pytest.approx(100 * (r["mobility_mph"] - ideal) / ideal)
     nc = [r for r in rows if r["strategy"] == "no_control"]
-    assert all(r["cmd_age_p50_ms"] is None and r["fallback_share"] is None and r["uplink_latency_ms"] is None for r in nc)
+    assert all(r["cmd_age_p50_ms"] is None and r["fallback_share"] is None and r["uplink_latency_ms"] is None
+               and r["rsu_over_period"] is None for r in nc)
     one = next(r for r in oc if r["latency_ms"] == 100 and r["fallback"] and r["seed"] == 1)  # this run alone
     assert one["crit_mobility"] and not one["crit_fuel"] and one["crit_any"]
 
