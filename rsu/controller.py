@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Literal
 
@@ -61,6 +61,8 @@ from .merge_order import PatternCache, SearchConfig, Veh, Weights, eta_to_merge,
 from .receding import GroupTracker, Member, Pred, TrackerConfig
 from .safety import SAFETY_BRAKE, SAFETY_MARGIN_M, SAFETY_RATE, SAFETY_RECOVERY, accel_bound, accel_bound_relative, barrier_relative, leader_accel_floor
 from .zones import Zones, main_buffer_end, main_buffer_length, mainline_density, ramp_leader
+
+WARM_MIN_VEHICLES = 8  # -  warm-up from this group size: below it (<= 35 orders) a cold search takes < 10 ms
 
 __all__ = [
     "VehicleObs",
@@ -422,6 +424,30 @@ class RampController:
         if self.cfg.safety_filter:
             self._safety(t, commands, events)
         return ControlOutput(commands=commands, released=released, events=events)
+
+    def warm_up(self, min_vehicles: int = WARM_MIN_VEHICLES, stop: Callable[[], bool] = lambda: False) -> int:
+        """Fill the gain cache for the group sizes of at least `min_vehicles` (both predecessor cases),
+        the largest first, in at most half the cache, until `stop()` says so; returns the sizes filled.
+
+        Pure memoisation (the decisions do not change): it moves the cold cost of a large group's
+        first search (README, "RSU decision time") to start-up, where a realtime RSU can afford it and
+        a control period cannot. The largest end up the most recently used, so the LRU evicts them last.
+        """
+        c = self.cfg
+        if c.terminal != "dare":  # the search and prediction read the cache only with the DARE terminal
+            return 0
+        sizes = [(m, r, lead) for m in range(c.max_main + 1) for r in range(1, c.max_ramp + 1)
+                 for lead in (False, True) if m + r >= min_vehicles]
+        sizes.sort(key=lambda x: (-math.comb(x[0] + x[1], x[1]), x))
+        done = []
+        for size in sizes[: c.cache_entries // 2]:
+            if stop():
+                break
+            self._cache.get(*size, self._scfg)
+            done.append(size)
+        for size in reversed(done):  # re-touch, smallest first
+            self._cache.get(*size, self._scfg)
+        return len(done)
 
     def stats(self) -> dict:
         s = dict(self._stats)

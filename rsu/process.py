@@ -44,6 +44,7 @@ LOCKSTEP_WAIT_S = 5.0  # s (wall) to wait for an expected BSM before counting it
 TIME_EPS = 1e-9  # s
 POLL_S = 0.001  # s (wall); realtime: how often the RSU looks for newly delivered BSMs
 BATCH_WAIT_S = 0.02  # s (wall); realtime: longest wait for the rest of a period's BSMs
+WARM_UP_BUDGET_S = 2.5  # s (wall); realtime: gain-cache warm-up at start (the harness leaves 4 s to start)
 STATS_FILE = "rsu_stats.json"
 DECISIONS_FILE = "decisions.jsonl"
 
@@ -87,11 +88,12 @@ class RsuCore:
             self.compute_s.append(time.perf_counter() - w0)
 
     def compute_stats(self) -> dict:
-        """Wall time of the decisions (ms) and how many took longer than the control period: in a
-        realtime run those are late; a lockstep run shows what realtime would face on this machine."""
+        """Wall time of the decisions (ms; linear-interpolated percentiles) and how many took longer
+        than the control period: in a realtime run those are late. A lockstep run (no gain-cache
+        warm-up) shows the rest of what realtime faces on this machine, plus the cold first searches."""
         ms = np.asarray(self.compute_s) * 1000.0
         if not ms.size:
-            return {"n": 0}
+            return {"n": 0, "p50": None, "p99": None, "max": None, "over_period": 0}
         return {"n": int(ms.size), "p50": round(float(np.percentile(ms, 50)), 3),
                 "p99": round(float(np.percentile(ms, 99)), 3), "max": round(float(ms.max()), 3),
                 "over_period": int(np.count_nonzero(ms > self.dt * 1000.0))}
@@ -175,6 +177,12 @@ class RsuNode:
         self._subs = [self.bsms]
         if self.lockstep:
             self._subs.append(Subscriber(session, keys.tick(site, "decide"), self._on_tick, expect=Tick, rejects=self.rejects))
+        else:  # realtime: fill the gain cache before going live, within the harness's start slack
+            w0 = time.perf_counter()
+            budget = conf.get("warm_up_s", WARM_UP_BUDGET_S)
+            n = self.core.ctrl.warm_up(stop=lambda: time.perf_counter() - w0 > budget)
+            self.stats["warm_up_s"] = round(time.perf_counter() - w0, 3)
+            self.stats["warm_up_sizes"] = n
         self._token = session.liveliness().declare_token(keys.alive_rsu(site))
         self._up_model = None if spec.uplink.ideal else up_model
         self.rec = RsuRecording(conf["record"], self.core, self._up_model) if conf.get("record") else None
@@ -312,6 +320,8 @@ class RsuNode:
             "aoi_p99_ms": _ms(_quantile(ages, 0.99)),
             "decide_wall_s": {k: round(v, 3) for k, v in self._wall.items()} if self.lockstep else None,
             "compute_ms": self.core.compute_stats(),
+            "warm_up_s": self.stats.get("warm_up_s"),  # realtime: gain cache filled before going live
+            "warm_up_sizes": self.stats.get("warm_up_sizes"),
         }
 
     def close(self) -> None:

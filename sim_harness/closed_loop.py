@@ -58,6 +58,7 @@ MERGE_HEADWAY_S = 0.5  # s, least time headway the merge gate accepts, to its ne
 PHASE_TIMEOUT_S = 10.0  # s (wall) for one lockstep phase; an agent silent that long is declared dead
 SPAWN_TIMEOUT_S = 30.0  # s (wall) for new agents to come alive (many start at once on 2 cores)
 RSU_START_TIMEOUT_S = 30.0  # s (wall)
+REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
 AGENT_STATS_FILE = "agent_stats.jsonl"
 IMPAIR_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "burst_len")
 
@@ -268,7 +269,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.lockstep = o["clock"] == "lockstep"
         self.site = keys.DEFAULT_SITE
         self.out = Path(run.out_dir)
-        self.epoch = time.time() + 1.0  # realtime: sim t=0 one second from now (spawn slack)
+        self.epoch = time.time() + REALTIME_START_SLACK_S  # realtime: sim t = 0 (lockstep clocks ignore it)
         self.clock = LockstepClock() if self.lockstep else WallClock(self.epoch, o["speed"])
         self.inbox = _Inbox()
         self.recorder = getattr(run, "recorder", None)
@@ -328,10 +329,12 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         # metrics, recording) is the harness's own
         self.phase_wall: dict[str, float] = defaultdict(float)
 
-    def _start_rsu(self) -> None:
+    def _start_rsu(self, warm_up_s: float | None = None) -> None:
+        """Start the RSU and wait for its token; `warm_up_s`: its realtime gain-cache budget (None: its own)."""
         self.inbox.rsu_alive = False
+        conf = self.rsu_conf if warm_up_s is None else {**self.rsu_conf, "warm_up_s": warm_up_s}
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
-               "--config-json", json.dumps(self.rsu_conf), "--out", str(self.out), "--lifeline"]
+               "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")
         self.rsu = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._rsu_log, stderr=self._rsu_log,
                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -558,7 +561,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.inbox.wait(lambda: not self.inbox.rsu_alive, 2.0)
         if (self._rsu_killed_at is not None and o["restart_rsu_after"] >= 0
                 and t >= self._rsu_killed_at + o["restart_rsu_after"] and not self.inbox.rsu_alive):
-            self._start_rsu()
+            self._start_rsu(warm_up_s=0.0)  # mid-run the loop waits for it: no warm-up
             self.counters["rsu_restarts"] += 1
 
     # --- the end ------------------------------------------------------------------------------

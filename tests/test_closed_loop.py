@@ -193,6 +193,7 @@ def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     assert c["decisions"] >= 1 and c["commanded_steps"] > 500
     assert c["fallback_steps"] <= 0.05 * c["commanded_steps"]
     assert 0 < c["compute_ms"]["n"] <= s["run"]["steps"] + 5  # one decision per BSM period, timed
+    assert json.loads((tmp_path / "rsu_stats.json").read_text())["warm_up_s"] > 0  # gains cached before going live
     assert v["cmd_age_p99_ms"] < 300.0  # the agents' command timeout
     assert r["realtime_overruns"] <= 0.05 * s["run"]["steps"]
 

@@ -216,7 +216,7 @@ def test_rsu_core_times_every_decision_and_counts_those_over_the_period():
     from rsu.process import RsuCore
 
     core = RsuCore({})
-    assert core.compute_stats() == {"n": 0}
+    assert core.compute_stats() == {"n": 0, "p50": None, "p99": None, "max": None, "over_period": 0}
     for k in range(5):
         core.decide(k * core.dt, set())
     st = core.compute_stats()

@@ -239,3 +239,29 @@ def test_errors_name_the_parameter():
         SearchConfig(horizon_s=0.05).validate()
     with pytest.raises(ParameterError, match="policy"):
         search([Veh("m0", "main", -10.0, 30.0)], [], None, cfg, policy="random")
+
+
+def test_controller_warm_up_fills_the_largest_sizes_and_changes_no_result():
+    from rsu.controller import ControlConfig, RampController
+
+    ctl = RampController(ControlConfig(max_main=4, max_ramp=4, cache_entries=8))
+    key = lambda m, r, lead: (m, r, lead, ctl._scfg.dt, ctl._scfg.weights)  # noqa: E731
+    # sizes with m + r >= 7: (4,4) C(8,4) = 70 orders, (3,4) and (4,3) 35, each with and without a
+    # predecessor; half the cache (4) takes the largest: (4,4) x 2, then (3,4) x 2 -- and leaves the
+    # largest the most recently used, so that the LRU evicts them last
+    assert ctl.warm_up(min_vehicles=7) == 4
+    assert list(ctl._cache._d) == [key(3, 4, True), key(3, 4, False), key(4, 4, True), key(4, 4, False)]
+    for m, r in ((1, 1), (2, 1), (3, 1), (4, 1), (1, 2), (2, 2)):  # six sizes met at run time: two go
+        search(*_group(m, r, seed=m, lead=False), ctl._scfg, ctl._cache)
+    assert len(ctl._cache) == 8 and key(3, 4, True) not in ctl._cache._d and key(3, 4, False) not in ctl._cache._d
+    assert key(4, 4, False) in ctl._cache._d and key(4, 4, True) in ctl._cache._d
+    for lead in (False, True):
+        main, ramp, pred = _group(4, 4, seed=3, lead=lead)
+        warm = search(main, ramp, pred, ctl._scfg, ctl._cache)
+        cold = search(main, ramp, pred, ctl._scfg, PatternCache())
+        assert warm.cache_hit and not cold.cache_hit
+        assert warm.chosen == cold.chosen and np.array_equal(warm.fuel_ml, cold.fuel_ml)
+    calls = iter(range(10))
+    assert RampController().warm_up(stop=lambda: next(calls) >= 2) == 2  # stops when told (a time budget)
+    assert RampController().warm_up(min_vehicles=13) == 0  # no size that large (6 + 6 at most)
+    assert RampController(ControlConfig(terminal="q")).warm_up() == 0  # the "q" terminal reads no cache
