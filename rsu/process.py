@@ -44,7 +44,7 @@ LOCKSTEP_WAIT_S = 5.0  # s (wall) to wait for an expected BSM before counting it
 TIME_EPS = 1e-9  # s
 POLL_S = 0.001  # s (wall); realtime: how often the RSU looks for newly delivered BSMs
 BATCH_WAIT_S = 0.02  # s (wall); realtime: longest wait for the rest of a period's BSMs
-WARM_UP_BUDGET_S = 2.5  # s (wall); realtime: gain-cache warm-up at start (the harness leaves 4 s to start)
+WARM_UP_BUDGET_S = 2.5  # s (wall); realtime: gain-cache warm-up at start, inside the harness's start slack
 STATS_FILE = "rsu_stats.json"
 DECISIONS_FILE = "decisions.jsonl"
 
@@ -179,7 +179,7 @@ class RsuNode:
             self._subs.append(Subscriber(session, keys.tick(site, "decide"), self._on_tick, expect=Tick, rejects=self.rejects))
         else:  # realtime: fill the gain cache before going live, within the harness's start slack
             w0 = time.perf_counter()
-            budget = conf.get("warm_up_s", WARM_UP_BUDGET_S)
+            budget = conf.get("warm_up_budget_s", WARM_UP_BUDGET_S)
             n = self.core.ctrl.warm_up(stop=lambda: time.perf_counter() - w0 > budget)
             self.stats["warm_up_s"] = round(time.perf_counter() - w0, 3)
             self.stats["warm_up_sizes"] = n

@@ -329,10 +329,11 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         # metrics, recording) is the harness's own
         self.phase_wall: dict[str, float] = defaultdict(float)
 
-    def _start_rsu(self, warm_up_s: float | None = None) -> None:
-        """Start the RSU and wait for its token; `warm_up_s`: its realtime gain-cache budget (None: its own)."""
+    def _start_rsu(self, warm_up_budget_s: float | None = None) -> None:
+        """Start the RSU and wait for its token; `warm_up_budget_s`: its realtime gain-cache budget
+        (None: the RSU's default)."""
         self.inbox.rsu_alive = False
-        conf = self.rsu_conf if warm_up_s is None else {**self.rsu_conf, "warm_up_s": warm_up_s}
+        conf = self.rsu_conf if warm_up_budget_s is None else {**self.rsu_conf, "warm_up_budget_s": warm_up_budget_s}
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
                "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")
@@ -561,7 +562,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.inbox.wait(lambda: not self.inbox.rsu_alive, 2.0)
         if (self._rsu_killed_at is not None and o["restart_rsu_after"] >= 0
                 and t >= self._rsu_killed_at + o["restart_rsu_after"] and not self.inbox.rsu_alive):
-            self._start_rsu(warm_up_s=0.0)  # mid-run the loop waits for it: no warm-up
+            self._start_rsu(warm_up_budget_s=0.0)  # mid-run the loop waits for it: no warm-up
             self.counters["rsu_restarts"] += 1
 
     # --- the end ------------------------------------------------------------------------------

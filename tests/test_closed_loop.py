@@ -193,7 +193,8 @@ def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     assert c["decisions"] >= 1 and c["commanded_steps"] > 500
     assert c["fallback_steps"] <= 0.05 * c["commanded_steps"]
     assert 0 < c["compute_ms"]["n"] <= s["run"]["steps"] + 5  # one decision per BSM period, timed
-    assert json.loads((tmp_path / "rsu_stats.json").read_text())["warm_up_s"] > 0  # gains cached before going live
+    rsu = json.loads((tmp_path / "rsu_stats.json").read_text())  # gains cached before going live, and kept
+    assert rsu["warm_up_s"] > 0 and 1 <= rsu["warm_up_sizes"] <= rsu["controller"]["cache_entries"]
     assert v["cmd_age_p99_ms"] < 300.0  # the agents' command timeout
     assert r["realtime_overruns"] <= 0.05 * s["run"]["steps"]
 
@@ -292,4 +293,3 @@ def test_full_scenario1_is_safe_and_inflow_follows_q_suggested(tmp_path):
     assert _controlled_gap_episodes(pq.read_table(tmp_path / "trajectories.parquet").to_pandas())[0] == 0
     for ph in s["ramp"]["inflow_by_phase"]:
         assert 0.85 <= ph["achieved_ratio"] <= 1.15, ph
-
