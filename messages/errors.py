@@ -1,8 +1,10 @@
-"""The one user-facing error type.
+"""The user-facing error types.
 
 Anything a user can get wrong (a config field, a CLI argument, a study file) raises
 `UserError` with a one-line message that names the field and what was expected. The CLI
 prints it as `ecoramp: error: <message>` and exits 2; it never prints a traceback for it.
+A run that cannot go on because a process it started failed (the RSU or an agent did not come
+up, a pool worker exited) raises `RunFailure`: one line that says where to look, exit 1.
 """
 
 
@@ -17,6 +19,10 @@ class UserError(ValueError):
         if got is not None:
             msg += f", got {got!r}"
         super().__init__(msg)
+
+
+class RunFailure(RuntimeError):
+    """A process of the run failed; the message names it and its log."""
 
 
 class CodecError(ValueError):

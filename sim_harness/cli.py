@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from messages.errors import UserError
+    from messages.errors import RunFailure, UserError
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -55,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"ecoramp: error: {exc}", file=sys.stderr)
         return 2
+    except RunFailure as exc:
+        print(f"ecoramp: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("ecoramp: interrupted", file=sys.stderr)
         return 130

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -41,7 +42,7 @@ import zenoh
 from messages import keys
 from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
-from messages.errors import UserError
+from messages.errors import RunFailure, UserError
 from messages.impairment import ImpairmentSpec, link_models
 from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
 from messages.session import Router
@@ -60,6 +61,7 @@ SPAWN_TIMEOUT_S = 30.0  # s (wall) for new agents to come alive (many start at o
 RSU_START_TIMEOUT_S = 30.0  # s (wall)
 REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
 AGENT_STATS_FILE = "agent_stats.jsonl"
+MAX_POOL_WORKERS = 64  # -  pooled worker processes (several hosts' worth)
 IMPAIR_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "burst_len")
 
 
@@ -87,6 +89,36 @@ def impairment_from_options(o: dict) -> ImpairmentSpec:
             "burst_len": o[f"{link}_burst_len"],
         }
     return ImpairmentSpec.from_dict(d, prefix="--opt")
+
+
+def check_control_options(o: dict) -> None:
+    """The option checks of optimal_control and its in-process twin (whichever keys the strategy has),
+    in the user's --opt names and units; run before anything of the run is touched."""
+    choices = {"clock": ("lockstep", "realtime"), "placement": PLACEMENTS, "policy": ("optimal", "fcfs")}
+    for key, allowed in choices.items():
+        if key in o and o[key] not in allowed:
+            raise UserError(f"--opt {key}", f"one of {', '.join(allowed)}", o[key])
+    for key in ("cmd_timeout_s", "speed"):
+        if key in o and not o[key] > 0:
+            raise UserError(f"--opt {key}", "a number > 0", o[key])
+    if "workers" in o and not 1 <= o["workers"] <= MAX_POOL_WORKERS:
+        raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
+    if o.get("pool_cmd") and o.get("placement") != "pooled":
+        raise UserError("--opt pool_cmd", "placement=pooled (a pool command starts pool workers)", o.get("placement"))
+    if "uplink_latency_ms" not in o:
+        return
+    try:
+        impairment_from_options(o)
+    except UserError as exc:  # "--opt.uplink.latency_s" (messages.impairment, s) -> "--opt uplink_latency_ms"
+        m = re.fullmatch(r"--opt\.(uplink|downlink)\.(\w+)", exc.field)
+        if m is None:
+            raise
+        link, name = m.groups()
+        if name in ("latency_s", "jitter_s"):
+            key = f"{link}_{name[:-2]}_ms"
+            ms = re.sub(r"-?\d+(?:\.\d+)?(?:e-?\d+)?", lambda n: f"{float(n.group()) * 1000:g}", exc.expected)
+            raise UserError(f"--opt {key}", f"{ms} ms", o[key]) from None
+        raise UserError(f"--opt {link}_{name}", exc.expected, exc.got) from None
 
 
 def rsu_config(run: RunContext) -> dict:
@@ -252,19 +284,14 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     }
 
     # --- set-up -------------------------------------------------------------------------------
+    @classmethod
+    def check_options(cls, o: dict) -> None:
+        check_control_options(o)
+
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)
         o = run.options
-        if o["clock"] not in ("lockstep", "realtime"):
-            raise UserError("--opt clock", "one of lockstep, realtime", o["clock"])
-        if o["placement"] not in PLACEMENTS:
-            raise UserError("--opt placement", f"one of {', '.join(PLACEMENTS)}", o["placement"])
-        if o["policy"] not in ("optimal", "fcfs"):
-            raise UserError("--opt policy", "one of optimal, fcfs", o["policy"])
-        if not o["cmd_timeout_s"] > 0:
-            raise UserError("--opt cmd_timeout_s", "a number > 0", o["cmd_timeout_s"])
-        if not o["speed"] > 0:
-            raise UserError("--opt speed", "a number > 0", o["speed"])
+        self.check_options(o)  # (resolve_options has; a RunContext built by hand may not have been)
         self.spec = impairment_from_options(o)
         self.lockstep = o["clock"] == "lockstep"
         self.site = keys.DEFAULT_SITE
@@ -275,8 +302,6 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.recorder = getattr(run, "recorder", None)
 
         zcfg = o["zenoh_config"] or None
-        if o["pool_cmd"] and o["placement"] != "pooled":
-            raise UserError("--opt pool_cmd", "placement=pooled (a pool command starts pool workers)", o["placement"])
         self.router = Router(listen=[o["router_listen"]] if o["router_listen"] else None, config_file=zcfg).open()
         self.endpoint = self.router.endpoint
         # the harness's own traffic goes on the router's session: no loopback hop to its own router
@@ -341,7 +366,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
         if not self.inbox.wait(lambda: self.inbox.rsu_alive or self.rsu.poll() is not None, RSU_START_TIMEOUT_S) \
                 or not self.inbox.rsu_alive:
-            raise RuntimeError(f"the RSU process did not start; see {self.out / 'rsu.log'}")
+            raise RunFailure(f"the RSU process did not start; see {self.out / 'rsu.log'}")
 
     # --- Zenoh callbacks ----------------------------------------------------------------------
     def _on_ack(self, key: str, msg) -> None:
@@ -456,7 +481,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             if dead or time.monotonic() > deadline:
                 missing = dead or [v for v in new if v not in self.inbox.alive]
                 why = "exited" if dead else f"did not come alive in {SPAWN_TIMEOUT_S:g} s"
-                raise RuntimeError(f"agent(s) {missing[:5]} {why}; see {self.out / 'agents.log'}")
+                raise RunFailure(f"agent(s) {missing[:5]} {why}; see {self.out / 'agents.log'}")
 
     def _orphan(self, world, vid: str, why: str) -> None:
         self.driven.discard(vid)

@@ -19,7 +19,8 @@ from messages.schema import Action
 from rsu.process import TIME_EPS, RsuCore, event_record
 from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_of
 
-from .closed_loop import AgentDriven, OptimalControlStrategy, impairment_from_options, rsu_config, sense_message
+from .closed_loop import (AgentDriven, OptimalControlStrategy, check_control_options, impairment_from_options, rsu_config,
+                          sense_message)
 from .strategies import RunContext, Strategy
 
 
@@ -38,6 +39,10 @@ class InProcessOptimalControl(AgentDriven, Strategy):
     name = "optimal_control_inproc"
     OPTIONS = {k: v for k, v in OptimalControlStrategy.OPTIONS.items()
                if k in ("policy", "cmd_timeout_s", "fallback") or k.startswith(("uplink_", "downlink_"))}
+
+    @classmethod
+    def check_options(cls, o: dict) -> None:
+        check_control_options(o)
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)

@@ -213,7 +213,10 @@ def run_scenario(
         raise UserError("--step", "a step in (0, 1] s", step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError("--out", "a directory that can be created and written", f"{out_dir}: {exc.strerror}") from None
     for name in OUTPUT_FILES:
         (out_dir / name).unlink(missing_ok=True)
     run_id = run_id or f"{scenario.name}-{strategy}-seed{seed}-{uuid.uuid4().hex[:8]}"

@@ -6,11 +6,14 @@ lifeline: the harness holds the write end, so when the harness dies (even by SIG
 closes and the child shuts down -- no orphans, no held ports.
 Children are started with `subprocess` (fork+exec), never a bare fork: a forked Zenoh process hangs.
 `pool_cmd` replaces the local interpreter for pool workers, e.g. `ssh hostB /opt/ecoramp/.venv/bin/ecoramp
-agent`: ssh carries the same stdin lifeline, so remote workers are driven and reaped like local ones.
+agent`: ssh carries the same stdin lifeline, so remote workers are driven and reaped like local ones. Such
+a command gets its config as `--config-b64` (URL-safe base64 of the JSON): ssh joins its arguments and the
+remote shell splits them again, which would break a JSON argument apart.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import signal
@@ -18,6 +21,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from messages.errors import RunFailure, UserError
 
 PLACEMENTS = ("process", "pooled")
 STOP_GRACE_S = 3.0  # s; then SIGKILL
@@ -39,8 +44,6 @@ class AgentSpawner:
     def __init__(self, placement: str, agent_args: dict, log_dir: Path, workers: int = POOL_WORKERS,
                  pool_cmd: list[str] | None = None):
         if placement not in PLACEMENTS:
-            from messages.errors import UserError
-
             raise UserError("placement", f"one of {', '.join(PLACEMENTS)}", placement)
         self.placement = placement
         self.agent_args = agent_args
@@ -52,6 +55,7 @@ class AgentSpawner:
         self._stopping: list[subprocess.Popen] = []  # stopped, not yet reaped
         self.spawned = 0
         self._log = open(self.log_dir / "agents.log", "ab")
+        self._custom = bool(pool_cmd)
         self._base = list(pool_cmd) if pool_cmd else [sys.executable, "-m", "vehicle_agent.process"]
         self.worker_names: list[str] = []
         if placement == "pooled":
@@ -59,15 +63,21 @@ class AgentSpawner:
                 self.worker_names.append(f"w{i}")
                 self._workers.append(self._popen(["--pool", self.worker_names[-1]]))
 
+    def command(self, extra: list[str]) -> list[str]:
+        """The command line of one child (`extra`: `--vid VID` or `--pool NAME`)."""
+        conf = json.dumps(self.agent_args)
+        if self._custom:  # shell-safe through ssh (see the module docstring)
+            return [*self._base, "--config-b64", base64.urlsafe_b64encode(conf.encode()).decode(), "--lifeline", *extra]
+        return [*self._base, "--config-json", conf, "--lifeline", *extra]
+
     def _popen(self, extra: list[str]) -> subprocess.Popen:
-        cmd = [*self._base, "--config-json", json.dumps(self.agent_args), "--lifeline"]
-        return subprocess.Popen(
-            cmd + extra,
-            stdin=subprocess.PIPE,
-            stdout=self._log,
-            stderr=self._log,
-            env=_child_env(),
-        )
+        try:
+            return subprocess.Popen(self.command(extra), stdin=subprocess.PIPE, stdout=self._log, stderr=self._log,
+                                    env=_child_env())
+        except OSError as exc:  # not found, not executable
+            if self._custom:
+                raise UserError("--opt pool_cmd", "a command that can be started", f"{self._base[0]}: {exc.strerror}") from None
+            raise
 
     def spawn(self, vid: str) -> None:
         self.spawned += 1
@@ -118,8 +128,9 @@ class AgentSpawner:
         self._stopping = [p for p in self._stopping if p.poll() is None]
 
     def dead(self) -> list[str]:
-        """Agents whose process has exited although the harness did not stop them."""
-        return sorted(v for v, p in self._procs.items() if p.poll() is not None)
+        """Agents whose process (or pool worker) has exited although the harness did not stop them."""
+        gone = [v for v, w in self._where.items() if self._workers[w].poll() is not None]
+        return sorted(gone + [v for v, p in self._procs.items() if p.poll() is not None])
 
     def close(self) -> None:
         """Stop every child: EOF first, then SIGTERM, then SIGKILL."""
@@ -146,8 +157,12 @@ class AgentSpawner:
     @staticmethod
     def _send(p: subprocess.Popen, line: str) -> None:
         assert p.stdin is not None
-        p.stdin.write((line + "\n").encode())
-        p.stdin.flush()
+        try:
+            p.stdin.write((line + "\n").encode())
+            p.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise RunFailure(f"pool worker {' '.join(p.args[:3]) if isinstance(p.args, list) else p.args} exited "
+                             f"(code {p.poll()}); see agents.log") from None
 
 
 def _close_stdin(p: subprocess.Popen) -> None:

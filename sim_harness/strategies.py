@@ -70,6 +70,10 @@ class Strategy:
     name = "base"
     OPTIONS: dict[str, tuple[type, Any, str]] = {}
 
+    @classmethod
+    def check_options(cls, o: dict[str, Any]) -> None:
+        """Cross-value checks of resolved options (UserError); runs before the run directory is touched."""
+
     def start(self, world, run: RunContext) -> None:
         self.run = run
 
@@ -86,6 +90,8 @@ class Strategy:
 def _convert(key: str, kind: type, raw: Any) -> Any:
     if isinstance(raw, kind) and not (kind in (int, float) and isinstance(raw, bool)):
         return raw
+    if kind is str and isinstance(raw, (bool, int, float)):  # --opt pool_cmd=false was read as a TOML literal
+        return str(raw).lower() if isinstance(raw, bool) else str(raw)
     if isinstance(raw, str):
         try:
             if kind is bool:
@@ -114,6 +120,7 @@ def resolve_options(cls: type, name: str, raw: dict[str, Any]) -> dict[str, Any]
             valid = ", ".join(sorted(table)) or "none"
             raise UserError(f"--opt {key}", f"an option of strategy {name} ({valid})", key)
         out[key] = _convert(key, table[key][0], value)
+    cls.check_options(out)
     return out
 
 

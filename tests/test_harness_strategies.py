@@ -139,3 +139,35 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     assert not h.inbox.rsu_answered
     h._on_act_tick("ecoramp/sr91/clock/tick/act", Tick(step=8, sim_time=0.8, phase="act", expect={"m1": 4}))
     assert h.inbox.rsu_answered
+
+
+@pytest.mark.parametrize("strategy, opt, field, words", [
+    ("optimal_control", {"placement": "bogus"}, "--opt placement", "process, pooled"),
+    ("optimal_control", {"policy": "random"}, "--opt policy", "optimal, fcfs"),
+    ("optimal_control", {"clock": "sundial"}, "--opt clock", "lockstep, realtime"),
+    ("optimal_control", {"speed": "0"}, "--opt speed", "> 0"),
+    ("optimal_control", {"workers": "0"}, "--opt workers", "[1, 64]"),
+    ("optimal_control", {"placement": "pooled", "workers": -1}, "--opt workers", "[1, 64]"),
+    ("optimal_control", {"pool_cmd": "ssh b ecoramp agent"}, "--opt pool_cmd", "placement=pooled"),
+    # the user's key and unit, not messages.impairment's (uplink.latency_s, in s)
+    ("optimal_control", {"uplink_latency_ms": -100}, "--opt uplink_latency_ms", "[0, 60000] ms"),
+    ("optimal_control_inproc", {"downlink_jitter_ms": 1e9}, "--opt downlink_jitter_ms", "[0, 60000] ms"),
+    ("optimal_control_inproc", {"uplink_loss_rate": 2}, "--opt uplink_loss_rate", "[0, 1)"),
+    ("optimal_control_inproc", {"cmd_timeout_s": 0}, "--opt cmd_timeout_s", "> 0"),
+])
+def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, strategy, opt, field, words):
+    """A typo aimed at an existing run directory must not clear it: every option check runs in
+    resolve_options, before run_scenario deletes the previous run's outputs or starts SUMO."""
+    (tmp_path / "summary.json").write_text("{\"previous\": true}")
+    with pytest.raises(UserError) as exc:
+        run_scenario(load_scenario("scenario1"), strategy, 1, tmp_path, duration_s=5.0, options=opt)
+    assert exc.value.field == field and words in exc.value.expected, str(exc.value)
+    assert (tmp_path / "summary.json").read_text() == "{\"previous\": true}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+
+
+def test_a_string_option_keeps_text_that_looks_like_a_literal():
+    """`--opt pool_cmd=false` is parsed as TOML first (False); a str option takes the text back."""
+    cls = S.load_strategy("optimal_control")
+    got = S.resolve_options(cls, "optimal_control", {"placement": "pooled", "pool_cmd": False, "zenoh_config": 12})
+    assert got["pool_cmd"] == "false" and got["zenoh_config"] == "12"

@@ -8,6 +8,7 @@ spawns it with `--config-json` and `--lifeline`, and controls a pool worker thro
 from __future__ import annotations
 
 import argparse
+import base64
 import json
 import os
 import signal
@@ -55,6 +56,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-fallback", action="store_false", dest="fallback", default=None, help="keep a stale command")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (overrides the safe defaults)")
     p.add_argument("--config-json", help=argparse.SUPPRESS)
+    p.add_argument("--config-b64", help=argparse.SUPPRESS)  # the same, URL-safe base64 (through ssh: no quoting)
     p.add_argument("--pool", metavar="NAME", help=argparse.SUPPRESS)
     p.add_argument("--lifeline", action="store_true", help=argparse.SUPPRESS)
     p.set_defaults(func=_cli)
@@ -64,6 +66,8 @@ def _cli(args: argparse.Namespace) -> int:
     conf = dict(DEFAULTS)
     if args.config_json:
         conf.update(json.loads(args.config_json))
+    if args.config_b64:
+        conf.update(json.loads(base64.urlsafe_b64decode(args.config_b64.encode())))
     for k in ("connect", "site", "seed", "clock", "cmd_timeout_s", "fallback", "zenoh_config"):
         v = getattr(args, k)
         if v is not None:
@@ -146,7 +150,11 @@ def _report(path: str | None, stats: dict) -> None:
     if not path:
         return
     line = (json.dumps(stats, sort_keys=True) + "\n").encode()
-    fd = os.open(Path(path), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(Path(path), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    except OSError as exc:  # e.g. a worker on another host: the run directory is the harness's
+        print(f"ecoramp agent: stats not written to {path}: {exc.strerror}", file=sys.stderr)
+        return
     try:
         os.write(fd, line)
     finally:
