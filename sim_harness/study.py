@@ -1173,13 +1173,14 @@ def critical_values(study: Study, runs: list[RunSpec], rows: list[dict]) -> list
             return x, ("; ".join(why[x][c] for c in criteria if c in why[x]) if x is not None else "")
 
         crit, trig = smallest(CRITERIA)
+        done = [x for x in xs if any(r["status"] == "ok" for r in s.points[x])]  # values with a finished run
         if crit is not None and any(r["ideal"] for r in s.points[crit]):
             trig += " -- already with ideal communication"
         rel, rel_trig = smallest(RELATIVE)
         res.append({
             "scenario": s.scenario, "grid": s.grid, "axis": s.axis, "strategy": s.strategy, "series": s.label,
             "fixed": ", ".join(f"{k}={_short(v)}" for k, v in s.fixed.items() if k != "fallback"), "fallback": s.fallback,
-            "tested": ", ".join(f"{x:g}" for x in xs), "tested_max": xs[-1] if xs else None,
+            "tested": ", ".join(f"{x:g}" for x in done), "tested_max": done[-1] if done else None,
             "critical": crit, "trigger": trig, "critical_vs_ideal": rel, "trigger_vs_ideal": rel_trig,
             **{f"first_{c}": first[c] for c in first},
             "unfinished_runs": sum(1 for x in xs for r in s.points[x] if r["status"] != "ok"),
@@ -1327,6 +1328,8 @@ def axis_value(axis: str, v: float | None) -> str:
 
 def _crit_text(c: dict) -> str:
     failed = f"; {c['unfinished_runs']} run(s) of this series failed or not run" if c["unfinished_runs"] else ""
+    if c["critical"] is None and c["tested_max"] is None:
+        return f"not tested: no run of this series finished ({c['unfinished_runs']} failed or not run)"
     if c["critical"] is None:
         return f"not reached within the sweep (tested up to {axis_value(c['axis'], c['tested_max'])}{failed})"
     text = f"**{axis_value(c['axis'], c['critical'])}** ({c['trigger']}{failed})"

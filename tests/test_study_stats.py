@@ -176,6 +176,23 @@ def test_critical_not_reached_and_failed_seed_dropped(synthetic, tmp_path):
     assert _crit_text(on) == "not reached within the sweep (tested up to 200 ms; 1 run(s) of this series failed or not run)"
 
 
+def test_a_series_whose_runs_all_failed_is_not_called_tested(synthetic, tmp_path):
+    """Every run of the fallback-on series failed: it has no tested value, and the text says why
+    rather than "not reached within the sweep"."""
+    st, runs, _ = synthetic
+    bad = {r.key for r in runs if r.strategy == "optimal_control" and r.options["fallback"]}
+    status = {r.key: ("failed", "boom") if r.key in bad else ("ok", "") for r in runs}
+    rows = build_rows(st, runs, status, tmp_path / "out")
+    on = next(c for c in critical_values(st, runs, rows) if c["fallback"])
+    n = sum(1 for r in runs if r.key in bad and not r.ideal)
+    assert on["tested"] == "" and on["tested_max"] is None and on["critical"] is None
+    from sim_harness.study import _crit_text
+
+    assert _crit_text(on).startswith("not tested: no run of this series finished (")
+    off = next(c for c in critical_values(st, runs, rows) if not c["fallback"])
+    assert off["tested"] == "0, 100, 200" and n > 0
+
+
 def test_aggregate_matches_scipy_per_configuration(synthetic):
     st, runs, rows = synthetic
     aggs = aggregate(rows)
