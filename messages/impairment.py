@@ -44,6 +44,7 @@ from messages.errors import UserError
 JITTER_DISTS = ("normal", "uniform", "exponential")
 LOSS_MODELS = ("none", "bernoulli", "gilbert_elliott")
 DELAY_MAX = 60.0  # s, bound on latency_s and jitter_s
+DEADLINE_TOL_S = 1e-6  # s; arriving at the deadline (to float noise) is on time: the agent's own freshness test
 BURST_MAX = 1.0e6  # messages, bound on burst_len
 GE_EPOCH = 65_536  # seqs between stationary restarts of the Gilbert-Elliott chain
 GE_CHECKPOINT = 256  # seqs between cached chain states (random access cost <= this many steps)
@@ -377,7 +378,7 @@ class ImpairedInbox(Generic[T]):
         """Every held message that is due at `now`, in (due, stream, seq) order."""
         entries = self._queue.pop_due_entries(now)
         if entries:
-            late = sum(1 for e in entries if e[3] is not None and now > e[3])
+            late = sum(1 for e in entries if e[3] is not None and now > e[3] + DEADLINE_TOL_S)
             self.counters.add("delivered", len(entries))
             if late:
                 self.counters.add("late", late)

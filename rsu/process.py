@@ -39,6 +39,8 @@ from rsu.belief import VehicleTable
 from rsu.controller import ControlConfig, Decision, GroupFormed, LeaderChanged, RampController, VehicleDropped
 
 CMD_VALIDITY_S = 0.3  # s; a command outlives two missed control periods, then the agent falls back
+RELEASE_REPEAT_S = 2.0  # s; `release` is repeated each period this long: one lost would leave the agent
+#                         in fallback (or on its stale command) until it leaves the network
 BSM_EXPIRY_S = 3.0  # s; a vehicle silent this long leaves the table (the controller then drops it)
 LOCKSTEP_WAIT_S = 5.0  # s (wall) to wait for an expected BSM before counting it missing
 TIME_EPS = 1e-9  # s
@@ -62,6 +64,11 @@ class RsuCore:
         self.demand = conf.get("demand") or []  # [{"t0","t1","q_main_per_lane","q_suggested"}] veh/s
         self.table = VehicleTable()
         self.stats = {"cmd_sent": 0, "release_sent": 0}
+        # the site's command validity (valid_until - issued_at); the harness sets it to the agents' timeout
+        self.cmd_validity_s = conf.get("cmd_validity_s", CMD_VALIDITY_S)
+        if not (isinstance(self.cmd_validity_s, (int, float)) and 0 < self.cmd_validity_s <= 60):
+            raise UserError("cmd_validity_s", "a number of seconds in (0, 60]", self.cmd_validity_s)
+        self._release_until: dict[str, float] = {}  # vid -> sim time its release stops being repeated
         self.compute_s: list[float] = []  # wall s per decide (telemetry: nothing decides on it)
         self._cmd_seq: dict[str, int] = {}
         self._commanded: set[str] = set()
@@ -113,10 +120,14 @@ class RsuCore:
         for vid in sorted(out.commands):
             c = out.commands[vid]
             cmds.append(self._command(vid, c.accel, c.mode, max(c.group_id, 0), t))
-        for vid in sorted(self._commanded - set(out.commands)):
-            if vid in self.table:  # control ended: tell it now rather than let it time out
-                cmds.append(self._command(vid, 0.0, "release", 0, t))
-                self.stats["release_sent"] += 1
+        for vid in self._commanded - set(out.commands):  # control ended: tell it now, and again
+            self._release_until[vid] = t + RELEASE_REPEAT_S
+        for vid in sorted(self._release_until):
+            if vid in out.commands or vid not in self.table or t > self._release_until[vid] + TIME_EPS:
+                del self._release_until[vid]
+                continue
+            cmds.append(self._command(vid, 0.0, "release", 0, t))
+            self.stats["release_sent"] += 1
         self._commanded = set(out.commands)
         return cmds, out.events
 
@@ -124,7 +135,7 @@ class RsuCore:
         seq = self._cmd_seq.get(vid, -1) + 1
         self._cmd_seq[vid] = seq
         self.stats["cmd_sent"] += 1
-        return AccelCommand(vid=vid, accel=accel, issued_at=t, valid_until=t + CMD_VALIDITY_S, plan_id=plan,
+        return AccelCommand(vid=vid, accel=accel, issued_at=t, valid_until=t + self.cmd_validity_s, plan_id=plan,
                             seq=seq, mode=mode)
 
     def pattern(self, order: tuple[str, ...]) -> str:
@@ -154,7 +165,7 @@ class RsuNode:
         self.clock = LockstepClock() if self.lockstep else WallClock(conf["epoch"], conf.get("speed", 1.0))
         self.out_dir = out_dir
         self.rejects = RejectCounter()
-        self.stats = {"missing_bsm": 0, "agents_lost": 0, "lost_notice_ms": [], "lost_wall": {}}
+        self.stats = {"missing_bsm": 0, "tokens_gone": 0, "lost_notice_ms": [], "lost_wall": {}}
         # lockstep, wall s: waiting for the expected BSMs (from the tick's arrival); deciding (deliver,
         # control, publish the commands and the reply)
         self._wall = {"wait_bsm": 0.0, "decide": 0.0}
@@ -198,7 +209,7 @@ class RsuNode:
             if sample.kind == zenoh.SampleKind.DELETE:
                 self._lost.add(vid)
                 self._back.discard(vid)
-                self.stats["agents_lost"] += 1
+                self.stats["tokens_gone"] += 1  # departures and crashes alike (the harness tells them apart)
                 self.stats["lost_wall"][vid] = time.time()
             else:
                 self._lost.discard(vid)
@@ -314,7 +325,7 @@ class RsuNode:
             "cmd_sent": self.core.stats["cmd_sent"],
             "release_sent": self.core.stats["release_sent"],
             "missing_bsm": self.stats["missing_bsm"],
-            "agents_lost": self.stats["agents_lost"],
+            "tokens_gone": self.stats["tokens_gone"],
             "lost_notice_ms_max": notice[-1] if notice else None,
             "aoi_p50_ms": _ms(_quantile(ages, 0.5)),
             "aoi_p99_ms": _ms(_quantile(ages, 0.99)),
@@ -356,6 +367,9 @@ class RsuRecording:
         self._groups: dict[int, object] = {}
         self._merged: dict[str, float] = {}
         self._next_inflow = 0.0
+        self._leader: str | None = None
+        self._pos: dict[str, tuple[float, float, float]] = {}  # vid -> (sim_time, x, y) of its newest BSM
+        self._marked = -1.0  # sim time of the last leader mark (one per BSM)
 
     def _step(self, t: float) -> int:
         return int(round(t / self.core.dt))
@@ -369,6 +383,8 @@ class RsuRecording:
                     self.rec.log_v2x(k, now, "bsm", bsm.vid, q, bsm.sim_time, None, True)
         self._last_seq[bsm.vid] = max(last, bsm.seq)
         self.rec.log_v2x(k, now, "bsm", bsm.vid, bsm.seq, bsm.sim_time, now, False)
+        if bsm.sim_time >= self._pos.get(bsm.vid, (-1.0,))[0]:
+            self._pos[bsm.vid] = (bsm.sim_time, bsm.x, bsm.y)
 
     def step(self, t: float, events: list[object]) -> None:
         k = self._step(t)
@@ -377,6 +393,7 @@ class RsuRecording:
                 self._groups[ev.group_id] = ev
             elif isinstance(ev, LeaderChanged):
                 self.rec.log_leader(k, t, ev.vid)
+                self._leader, self._marked = ev.vid, -1.0
             elif isinstance(ev, Decision):
                 g = self._groups.get(ev.group_id)
                 ranked = ranked_orders(ev)
@@ -384,6 +401,10 @@ class RsuRecording:
                 self.rec.log_decision(k, t, ev.group_id, leader, list(ev.chosen),
                                       [(list(ev.orders[i]), float(ev.fuel_ml[i])) for i in ranked],
                                       list(ev.chosen), t + np.asarray(ev.predicted_t), ev.predicted_s)
+        pos = self._pos.get(self._leader) if self._leader else None
+        if pos is not None and pos[0] > self._marked:  # at the BSM's own time: on the vehicle in the world view
+            self.rec.log_leader_mark(self._step(pos[0]), pos[0], pos[1], pos[2])
+            self._marked = pos[0]
         tab = self.core.table
         for vid in tab.vids():
             if vid not in self._merged and tab.origin(vid) == "ramp" and tab.s(vid) >= 0.0:

@@ -62,6 +62,7 @@ RSU_START_TIMEOUT_S = 30.0  # s (wall)
 REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
 AGENT_STATS_FILE = "agent_stats.jsonl"
 MAX_POOL_WORKERS = 64  # -  pooled worker processes (several hosts' worth)
+CMD_LOG_WAIT_S = 2.0  # s (wall); lockstep recording: at most this for the step's commands to be seen
 IMPAIR_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "burst_len")
 
 
@@ -142,7 +143,8 @@ def rsu_config(run: RunContext) -> dict:
             "main_buffer_max_m": z.main_buffer_max_m,
         },
     }
-    return {"control": control, "demand": sched}
+    # a command is valid as long as the agents may use it: the RSU stamps valid_until = issued_at + this
+    return {"control": control, "demand": sched, "cmd_validity_s": run.options["cmd_timeout_s"]}
 
 
 class _Inbox:
@@ -167,7 +169,8 @@ class AgentDriven:
     """What every strategy whose vehicles are driven by agents shares: actuation and its log."""
 
     def _init_driving(self, world) -> None:
-        world.declare_columns(mode=("str", "autonomous"), cmd_accel="float", cmd_age_s=("float", -1.0))
+        # a vehicle's first row (SUMO inserted it; its agent starts after) is SUMO's, as in the recording
+        world.declare_columns(mode=("str", "sumo"), cmd_accel="float", cmd_age_s=("float", -1.0))
         z = world.scenario.zones
         # lane discipline in the RSU's area: mainline buffer start to merging-area end, or further
         # downstream while a vehicle there is under control (see _apply)
@@ -299,6 +302,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.epoch = time.time() + REALTIME_START_SLACK_S  # realtime: sim t = 0 (lockstep clocks ignore it)
         self.clock = LockstepClock() if self.lockstep else WallClock(self.epoch, o["speed"])
         self.inbox = _Inbox()
+        self._act_expect: dict[str, int] = {}  # the commands of the last decision (the RSU's Tick(act))
         self.recorder = getattr(run, "recorder", None)
 
         zcfg = o["zenoh_config"] or None
@@ -330,7 +334,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.rsu_conf = {**common, **rsu_config(run)}
         if run.record:  # the RSU writes its part of the recording under the same id
             self.rsu_conf["record"] = {"path": str(self.out / "rsu.rrd"), "run_id": run.run_id}
-            self._cmd_log: list[bytes] = []
+            self._cmd_log: list[AccelCommand] = []
+            self._cmd_seen: dict[str, int] = {}  # vid -> newest command seq seen on the bus
             self._down_model = None if self.spec.downlink.ideal else link_models(self.spec, run.seed)[1]
             self._subs.append(Subscriber(s, keys.all_cmd(self.site), self._on_cmd_seen, expect=AccelCommand))
         self.agent_conf = {**common, "connect": [self.endpoint], "cmd_timeout_s": o["cmd_timeout_s"],
@@ -386,6 +391,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         with self.inbox.cv:  # the RSU's answer to this step's decide, sent to the agents
             if tick.step == self.inbox.deciding:  # a late one, of an earlier step, must not count now
                 self.inbox.rsu_answered = True
+                self._act_expect = tick.expect  # the commands the RSU sent this step
                 self.inbox.cv.notify_all()
 
     def _on_action(self, _key: str, act: Action) -> None:
@@ -408,14 +414,25 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         return False
 
     def _on_cmd_seen(self, _key: str, cmd: AccelCommand) -> None:
-        self._cmd_log.append(cmd)  # list.append is atomic; drained by the recorder each step
+        with self.inbox.cv:
+            self._cmd_log.append(cmd)
+            self._cmd_seen[cmd.vid] = max(cmd.seq, self._cmd_seen.get(cmd.vid, -1))
+            self.inbox.cv.notify_all()
 
     def drain_v2x(self) -> list[tuple]:
         """Commands seen on the bus since the last call, with their downlink fate (recording only):
-        (kind, vid, seq, sent_t, delivered_t or None if lost), from the same seeded link model."""
-        log, self._cmd_log = self._cmd_log, []
+        (kind, vid, seq, sent_t, delivered_t or None if lost), from the same seeded link model.
+
+        Lockstep: first wait until every command of the last decision (its Tick(act) lists them) is in,
+        so each step records the same commands run after run (the batched commands may still be in
+        Zenoh when the express Tick(act) has already arrived)."""
+        if self.lockstep:
+            self.inbox.wait(lambda: all(self._cmd_seen.get(v, -1) >= q for v, q in self._act_expect.items()),
+                            CMD_LOG_WAIT_S)
+        with self.inbox.cv:
+            log, self._cmd_log = self._cmd_log, []
         out = []
-        for c in log:
+        for c in sorted(log, key=lambda c: (c.issued_at, c.vid, c.seq)):
             delay = 0.0 if self._down_model is None else self._down_model.fate(c.vid, c.seq)
             out.append(("cmd", c.vid, c.seq, c.issued_at, None if delay is None else c.issued_at + delay))
         return out

@@ -12,7 +12,8 @@ support a `/**` suffix: `/vehicles/speed/**` selects the speed of every vehicle)
     /world/vehicles               every step  Points2D (x, y); class = origin x mode
                                   (colour + legend via the AnnotationContext on /world),
                                   label = vehicle id
-    /world/leader                 every step  Points2D under the current ramp leader
+    /world/leader                 every step  Points2D under the current ramp leader (the RSU's file: at
+                                              its latest BSM position)
     /timespace/mainline           sampled  Points2D (t, s) of mainline vehicles, colour = speed
     /timespace/ramp               sampled  Points2D (t, s) of the other vehicles
     /timespace/zones              static  Boxes2D [t_first, t_last] x [s0, s1] per zone
@@ -321,6 +322,7 @@ class _Buffers:
     meter_events: list[tuple[int, int, str]] = field(default_factory=list)
     meter_rate: list[tuple[int, int, float]] = field(default_factory=list)
     inflow: list[tuple[int, int, float, float]] = field(default_factory=list)
+    leader_marks: list[tuple[int, int, float, float]] = field(default_factory=list)  # (step, t_ns, x, y)
 
 
 # Per-vehicle quantities: (entity prefix, may be missing). Missing = NaN in log_step.
@@ -718,6 +720,17 @@ class Recorder:
                 self._buf.leader_events.append((int(step), _ns(t), "" if new is None else new))
             self._leader = new
             self._leader_known = True
+
+    def log_leader_mark(self, step: int, t: float, x: float, y: float) -> None:
+        """The ramp leader's position as this process knows it (the RSU: from its latest BSM), for a
+        recording without vehicle frames; one with frames draws `/world/leader` from them."""
+        if self._closed:
+            return
+        with self._lock:
+            if self._closed:
+                return
+            self._maybe_flush(int(step))
+            self._buf.leader_marks.append((int(step), _ns(t), float(x), float(y)))
 
     def log_inflow(self, step: int, t: float, q_suggested_veh_h: float, q_achieved_veh_h: float) -> None:
         """Inflow regulation: the RSU's suggested ramp inflow versus the achieved one (veh/h)."""
@@ -1139,6 +1152,10 @@ class Recorder:
                 indexes=_time_columns([e[0] for e in ev], [e[1] for e in ev]),
                 columns=rr.Scalars.columns(scalars=np.array([e[2] for e in ev])),
             )
+        if b.leader_marks:
+            ev = sorted(b.leader_marks, key=lambda e: e[0])
+            rec.send_columns(P_LEADER_MARK, indexes=_time_columns([e[0] for e in ev], [e[1] for e in ev]),
+                             columns=rr.Points2D.columns(positions=np.array([e[2:] for e in ev])).partition([1] * len(ev)))
         if b.inflow:
             ev = sorted(b.inflow, key=lambda e: e[0])
             idx = _time_columns([e[0] for e in ev], [e[1] for e in ev])

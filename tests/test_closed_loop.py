@@ -47,8 +47,10 @@ def test_every_vehicle_is_driven_by_its_own_agent(ideal):
     assert s["run"]["clock"] == "lockstep" and s["run"]["placement"] == "process"
     # one agent per vehicle SUMO ever had in the network
     assert s["run"]["agents_spawned"] == traj["vid"].nunique() > 20
-    # each step of each vehicle was driven by its agent's reported mode (never left to SUMO)
-    assert set(traj["mode"].unique()) <= {"commanded", "fallback", "autonomous"}
+    # SUMO inserts a vehicle (its first row); from then on its agent drives it (never left to SUMO)
+    first = traj.groupby("vid")["step"].transform("min") == traj["step"]
+    assert (traj.loc[first, "mode"] == "sumo").all()
+    assert set(traj.loc[~first, "mode"].unique()) <= {"commanded", "fallback", "autonomous"}
     assert (traj["mode"] == "commanded").sum() > 100
 
 
@@ -206,6 +208,15 @@ def test_lockstep_is_deterministic_across_runs(tmp_path):
     run(a, 40.0, "placement=pooled", seed=11)
     run(b, 40.0, "placement=pooled", seed=11)
     assert (a / "trajectories.parquet").read_bytes() == (b / "trajectories.parquet").read_bytes()
+    # the recordings too, the commands of each step included (README's recipe: the names differ)
+    from test_recording_common import rerun_cli
+
+    for name in ("recording.rrd", "rsu.rrd"):
+        for x in (a, b):
+            f = rerun_cli("rrd", "filter", "--drop-entity", "/__properties", str(x / name), "-o", str(x / f"cmp-{name}"))
+            assert f.returncode == 0, f.stderr[-2000:]
+        cmp = rerun_cli("rrd", "compare", str(a / f"cmp-{name}"), str(b / f"cmp-{name}"))
+        assert cmp.returncode == 0, (name, cmp.stdout[-1000:], cmp.stderr[-2000:])
 
 
 @pytest.mark.slow
@@ -273,6 +284,15 @@ def test_recording_agrees_with_the_trajectories(ideal):
         assert set(got) == set(at.index)
         for vid, (x, y) in got.items():
             assert x == pytest.approx(at.at[vid, "x"], abs=1e-3) and y == pytest.approx(at.at[vid, "y"], abs=1e-3)
+    # the ramp-leader marker (rsu.rrd, at the RSU's latest BSM) sits on the leader /rsu/leader names,
+    # where the parquet has that vehicle at the marker's step
+    changes = [(r["step"], (r["StateChange:state"] or [""])[0]) for r in read_rows(out / "rsu.rrd", "/rsu/leader")]
+    marks = read_rows(out / "rsu.rrd", "/world/leader")
+    assert changes and len(marks) > 10
+    xy = traj.set_index(["step", "vid"])[["x", "y"]]
+    for r in marks:
+        who = [vid for k, vid in changes if k <= r["step"]][-1]
+        assert who.startswith("r") and xy.loc[(r["step"], who)].tolist() == pytest.approx(r["Points2D:positions"][0], abs=1e-3)
     # the RSU's decisions on record are the ones the summary counts
     decisions = read_rows(out / "rsu.rrd", "/rsu/decisions")
     assert len(decisions) == s["control"]["decisions"] >= 1
@@ -293,3 +313,32 @@ def test_full_scenario1_is_safe_and_inflow_follows_q_suggested(tmp_path):
     assert _controlled_gap_episodes(pq.read_table(tmp_path / "trajectories.parquet").to_pandas())[0] == 0
     for ph in s["ramp"]["inflow_by_phase"]:
         assert 0.85 <= ph["achieved_ratio"] <= 1.15, ph
+
+
+def _inproc(tmp_path, duration: float, **opts):
+    from sim_harness.runner import run_scenario
+    from sim_harness.scenario import load_scenario
+
+    sc = load_scenario("scenario1").with_duration(duration, scale=True)
+    s = run_scenario(sc, "optimal_control_inproc", 1, tmp_path, progress=False, options=opts)
+    return s, pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
+
+
+def test_a_lost_release_does_not_leave_a_vehicle_on_its_stale_command(tmp_path):
+    """With 20 % downlink loss and no fallback, a single lost `release` used to leave a vehicle applying
+    its last command for the rest of its trip (cmd_age 21 s); the RSU now repeats it for 2 s."""
+    s, t = _inproc(tmp_path, 120.0, downlink_loss="bernoulli", downlink_loss_rate=0.2, fallback=False)
+    commanded = t[t["mode"] == "commanded"]
+    assert s["control"]["commanded_steps"] > 1000 and s["v2x"]["cmd_dropped"] > 100
+    # staler than 1 s = 10 commands lost in a row (0.2^10 = 1e-7): only a vehicle nobody commands any more
+    assert commanded["cmd_age_s"].max() < 1.0
+
+
+def test_agents_may_use_a_command_for_as_long_as_their_timeout(tmp_path):
+    """cmd_timeout_s = 0.5 with a 400 ms downlink: every command is applied at 400 ms, none falls back
+    (the RSU's valid_until follows the agents' timeout instead of a fixed 0.3 s)."""
+    s, t = _inproc(tmp_path, 90.0, downlink_latency_ms=400.0, cmd_timeout_s=0.5)
+    ages = t.loc[t["mode"] == "commanded", "cmd_age_s"]
+    assert s["control"]["commanded_steps"] > 500 and s["control"]["fallback_steps"] == 0
+    assert ages.round(6).eq(0.4).all()
+    assert s["v2x"]["cmd_late"] == 0

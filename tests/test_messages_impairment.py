@@ -248,3 +248,19 @@ def test_good_spec_round_trips_and_ints_become_floats():
     assert ImpairmentSpec.from_dict(spec.to_dict()) == spec
     assert spec.downlink.latency_s == 1.0 and isinstance(spec.downlink.latency_s, float)
     assert ImpairmentSpec.from_dict(None) == ImpairmentSpec()
+
+
+def test_a_command_due_exactly_at_its_deadline_is_not_late():
+    """Lockstep pops at t + 1e-9; a 0.3 s delay against a 0.3 s validity arrives on time (the agent
+    applies it as fresh), so it must not count as late; 0.1 s beyond it does."""
+    from messages.impairment import ImpairedInbox, LinkModel, LinkSpec
+
+    inbox = ImpairedInbox(LinkModel(LinkSpec(latency_s=0.3), 1, "downlink"))
+    for seq, t in enumerate((12.0, 12.1)):  # sent at t, valid until t + 0.3
+        inbox.push(f"c{seq}", "m000001", seq, t, deadline=t + 0.3)
+    assert inbox.pop_due(12.3 + 1e-9) == ["c0"]
+    assert inbox.counters.as_dict()["late"] == 0
+    assert inbox.pop_due(12.4 + 1e-9) == ["c1"]
+    inbox.push("c2", "m000001", 2, 12.2, deadline=12.4)  # due 12.5, valid until 12.4
+    assert inbox.pop_due(12.5 + 1e-9) == ["c2"]
+    assert inbox.counters.as_dict()["late"] == 1

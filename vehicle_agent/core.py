@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from messages.impairment import DEADLINE_TOL_S
 from rsu.inflow import IdmParams, idm_accel
 from rsu.params import ACC_MAX, ACC_MIN
 
@@ -84,7 +85,8 @@ class AgentCore:
         cmd = self._cmd
         if cmd is not None and not self._released:
             age = (sense.t if now is None else now) - cmd.issued_at
-            fresh = age <= self.cfg.cmd_timeout_s + 1e-9 and age <= cmd.valid_until - cmd.issued_at + 1e-9
+            # the downlink's late count uses the same tolerance (messages.impairment)
+            fresh = age <= self.cfg.cmd_timeout_s + DEADLINE_TOL_S and age <= cmd.valid_until - cmd.issued_at + DEADLINE_TOL_S
             if fresh or not self.cfg.fallback:
                 return self._count(Decision(_clip(cmd.accel), "commanded", cmd.seq, max(age, 0.0)))
             return self._count(Decision(self._own_law(sense), "fallback", -1, -1.0))
