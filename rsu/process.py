@@ -463,7 +463,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="host the router here, e.g. tcp/127.0.0.1:PORT")
     g.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an existing router")
     p.add_argument("--site", default=keys.DEFAULT_SITE, help=f"site name (default {keys.DEFAULT_SITE})")
-    p.add_argument("--config", help="JSON or TOML file: control, demand, impairment, clock, seed")
+    p.add_argument("--config", help="JSON or TOML file: control, demand, impairment, clock, seed, cmd_validity_s (s, default 0.3: set it to the agents' --cmd-timeout)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode (default lockstep)")
     p.add_argument("--out", help="directory for rsu_stats.json and decisions.jsonl")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (overrides the safe defaults)")

@@ -45,7 +45,7 @@ from messages.codec import RejectCounter
 from messages.errors import RunFailure, UserError
 from messages.impairment import ImpairmentSpec, link_models
 from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
-from messages.session import Router
+from messages.session import Router, zenoh_config
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
@@ -106,6 +106,13 @@ def check_control_options(o: dict) -> None:
         raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
     if o.get("pool_cmd") and o.get("placement") != "pooled":
         raise UserError("--opt pool_cmd", "placement=pooled (a pool command starts pool workers)", o.get("placement"))
+    if o.get("router_listen") or o.get("zenoh_config"):  # built, not opened: the endpoint and the file are checked
+        try:
+            zenoh_config("router", listen=[o["router_listen"]] if o.get("router_listen") else None,
+                         config_file=o.get("zenoh_config") or None)
+        except UserError as exc:
+            key = "zenoh_config" if exc.field.startswith("zenoh_config") else "router_listen"
+            raise UserError(f"--opt {key}", exc.expected, exc.got) from None
     if "uplink_latency_ms" not in o:
         return
     try:

@@ -149,6 +149,8 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"workers": "0"}, "--opt workers", "[1, 64]"),
     ("optimal_control", {"placement": "pooled", "workers": -1}, "--opt workers", "[1, 64]"),
     ("optimal_control", {"pool_cmd": "ssh b ecoramp agent"}, "--opt pool_cmd", "placement=pooled"),
+    ("optimal_control", {"router_listen": "bogus"}, "--opt router_listen", "Zenoh endpoints"),
+    ("optimal_control", {"zenoh_config": "/nonexistent/z.json5"}, "--opt zenoh_config", "Zenoh JSON5 config"),
     # the user's key and unit, not messages.impairment's (uplink.latency_s, in s)
     ("optimal_control", {"uplink_latency_ms": -100}, "--opt uplink_latency_ms", "[0, 60000] ms"),
     ("optimal_control_inproc", {"downlink_jitter_ms": 1e9}, "--opt downlink_jitter_ms", "[0, 60000] ms"),
@@ -169,5 +171,6 @@ def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, st
 def test_a_string_option_keeps_text_that_looks_like_a_literal():
     """`--opt pool_cmd=false` is parsed as TOML first (False); a str option takes the text back."""
     cls = S.load_strategy("optimal_control")
-    got = S.resolve_options(cls, "optimal_control", {"placement": "pooled", "pool_cmd": False, "zenoh_config": 12})
-    assert got["pool_cmd"] == "false" and got["zenoh_config"] == "12"
+    got = S.resolve_options(cls, "optimal_control", {"placement": "pooled", "pool_cmd": False})
+    assert got["pool_cmd"] == "false"
+    assert S._convert("--opt x", str, 12) == "12" and S._convert("--opt x", str, 1.5) == "1.5"
