@@ -151,7 +151,8 @@ def rsu_config(run: RunContext) -> dict:
         },
     }
     # a command is valid as long as the agents may use it: the RSU stamps valid_until = issued_at + this
-    return {"control": control, "demand": sched, "cmd_validity_s": run.options["cmd_timeout_s"]}
+    return {"control": control, "demand": sched,
+            "cmd_validity_s": run.options.get("cmd_timeout_s", OptimalControlStrategy.OPTIONS["cmd_timeout_s"][1])}
 
 
 class _Inbox:

@@ -174,3 +174,13 @@ def test_a_string_option_keeps_text_that_looks_like_a_literal():
     got = S.resolve_options(cls, "optimal_control", {"placement": "pooled", "pool_cmd": False})
     assert got["pool_cmd"] == "false"
     assert S._convert("--opt x", str, 12) == "12" and S._convert("--opt x", str, 1.5) == "1.5"
+
+
+def test_rsu_config_of_a_partial_option_set_uses_the_default_command_validity(tmp_path):
+    """benchmarks/bench_closed_loop.py's rig builds the RSU's config from {"policy": ...} alone."""
+    from sim_harness.closed_loop import rsu_config
+
+    ctx = S.RunContext(load_scenario("scenario1"), 1, tmp_path, "rig", "optimal_control", 60.0, 0.1, {"policy": "optimal"})
+    assert rsu_config(ctx)["cmd_validity_s"] == 0.3
+    full = S.resolve_options(S.load_strategy("optimal_control"), "optimal_control", {"cmd_timeout_s": "0.5"})
+    assert rsu_config(replace(ctx, options=full))["cmd_validity_s"] == 0.5
