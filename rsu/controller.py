@@ -58,7 +58,7 @@ from . import params
 from .errors import ParameterError
 from .inflow import IdmParams, default_q_suggested, hold_accel, idm_accel, idm_eta, t_proper
 from .merge_order import PatternCache, SearchConfig, Veh, Weights, eta_to_merge, gap_reference, predict_order, search
-from .receding import GroupTracker, Member, Pred, TrackerConfig
+from .receding import GroupTracker, Member, Pred, TrackerConfig, lead_in_range
 from .safety import SAFETY_BRAKE, SAFETY_MARGIN_M, SAFETY_RATE, SAFETY_RECOVERY, accel_bound, accel_bound_relative, barrier_relative, leader_accel_floor
 from .zones import Zones, main_buffer_end, main_buffer_length, mainline_density, ramp_leader
 
@@ -570,7 +570,7 @@ class RampController:
     ) -> list[Member]:
         vm = [Veh(o.vid, "main", o.s, o.v, o.length, v0[o.vid]) for o in main]
         vr = [Veh(o.vid, "ramp", o.s, o.v, o.length, v0[o.vid]) for o in ramp]
-        vp = None if pred is None else Veh(pred.vid, pred.origin, pred.s, pred.v, pred.length)
+        vp = self._scored_predecessor(pred, main + ramp, v0)
         tail = self.cfg.main_tail and self._tail_followed(main, len(ramp), {o.vid for o in main + ramp})
         res = search(vm, vr, vp, self._scfg, self._cache, self.cfg.policy, main_tail=tail)
         if res.allowed is not None and not bool(np.all(res.allowed)):
@@ -665,7 +665,7 @@ class RampController:
             self._stats["replans"] += 1
             vm = [Veh(m.vid, "main", obs[m.vid].s, obs[m.vid].v, m.length, m.v0) for m in members if m.origin == "main"]
             vr = [Veh(m.vid, "ramp", obs[m.vid].s, obs[m.vid].v, m.length, m.v0) for m in members if m.origin == "ramp"]
-            vp = None if pred is None else Veh(pred.vid, pred.origin, pred.s, pred.v, pred.length)
+            vp = self._scored_predecessor(pred, list(obs.values()), v0)
             pat = "".join("m" if m.origin == "main" else "r" for m in members)
             traj = predict_order(pat, vm, vr, vp, self._scfg, self._cache)
             order = tuple(m.vid for m in members)
@@ -676,6 +676,17 @@ class RampController:
                                    (float(traj["score_ml"]),), float(traj["score_ml"])))
         g.members = members
         g.tracker = GroupTracker(g.gid, members, self._tcfg)
+
+    def _scored_predecessor(self, pred: VehicleObs | None, members: list[VehicleObs], v0: Mapping[str, float]) -> Veh | None:
+        """The predecessor as the merge-order search scores it: only within the tracker's lead range
+        (receding.lead_in_range), as the tracker then drives the group; beyond it the group's front
+        tracks v_desired in both (a far predecessor would have the plan close a gap of hundreds of m)."""
+        if pred is None:
+            return None
+        front = max(members, key=lambda o: o.s)
+        if not lead_in_range(pred.s - pred.length - front.s, v0[front.vid], self._tcfg):
+            return None
+        return Veh(pred.vid, pred.origin, pred.s, pred.v, pred.length)
 
     def _predecessor(self, members: set[str], front_s: float) -> VehicleObs | None:
         """Nearest non-member ahead in merge-arrival (ETA) order, in the merge stream.

@@ -22,8 +22,8 @@ infinite-horizon value function: S_N = P (the DARE solution) and V_N = V_ss (the
 of the V recursion). Then (S, V, K, ff) sit at their fixed point for every k, so the
 finite-horizon prediction is exactly what the receding-horizon controller (converged gains)
 will do -- the consistency the paper asks for in III-C. `terminal="q"` is eq. 3 literally
-(S_N = C'QC, V_N = C'Q r_N); its gains are time-varying over the whole horizon (they do not
-converge within 20 s for these weights: rsu/tuning.py measures it).
+(S_N = C'QC, V_N = C'Q r_N); its gains are time-varying towards the end of the horizon (default
+weights, 20 s: they differ from the converged ones by 0.5 % 10 s before the end, 7 % 5 s before it).
 """
 
 from __future__ import annotations

@@ -3,7 +3,9 @@
 Nominal law. The converged gains of the finite-horizon tracker, from scipy's DARE, with the
 matching steady-state feed-forward (rsu/lqt.py); Q and R are those of the merge-order
 prediction, so the executed motion is the predicted one (the prediction uses the DARE value
-function as terminal weight). The current state is used at every step:
+function as terminal weight, and the merge-order search scores the predecessor only within the
+lead range, as here) until a re-solve, the safety filter or the world departs from it. The
+current state is used at every step:
 u = clip(-K z + F_r r + F_w v_pred) with z = (gaps, speeds) in merge order.
 
 Constraints, checked on the predicted closed loop over `check_horizon_s` (eq. 3):
@@ -14,7 +16,8 @@ Constraints, checked on the predicted closed loop over `check_horizon_s` (eq. 3)
   ramp vehicle of the pair is at s >= `cross_enforce_s` (0 = the start of the merging area):
   from there it may change into the merge lane at any step, and the pair is then same-lane
   whether or not its mainline vehicle has reached the merging area yet.
-Gap_min = headway x v_i0 (the follower's speed when the group formed), bumper to bumper.
+Gap_min = headway x v_i0 (the follower's speed when its control began: at group formation, or when
+the inflow hold of a held ramp leader began), bumper to bumper.
 
 Re-solve when the prediction violates a constraint ("enlarge the current time window until
 the constraints are satisfied"): for windows W = w0, 2 w0, ... up to `window_max_s`, solve
@@ -54,6 +57,7 @@ __all__ = [
     "Resolved",
     "Unsatisfiable",
     "find_violations",
+    "lead_in_range",
 ]
 
 
@@ -137,6 +141,15 @@ class Unsatisfiable:
     window_max_s: float
     worst: Violation
     n_violations: int
+
+
+def lead_in_range(gap_m: float, v0_front: float, cfg: TrackerConfig, on: bool = False) -> bool:
+    """Whether the predecessor enters the LQ cost: its bumper-to-bumper gap to the group's front is
+    below Gap_ref(v0_front) + lead_range_s x v_desired (x 1.2 while it is in: hysteresis). The
+    merge-order search applies the same rule, so that the plan it scores is the one the tracker drives."""
+    sc = cfg.search
+    rng = gap_reference(v0_front, sc) + cfg.lead_range_s * sc.v_desired
+    return gap_m < (1.2 * rng if on else rng)
 
 
 def _pairs(members: list[Member], pred: Pred | None) -> list[tuple[int, int, str]]:
@@ -362,12 +375,8 @@ class GroupTracker:
     def _lead_decision(self, s: np.ndarray, pred: Pred | None) -> bool:
         if pred is None:
             return False
-        sc = self.cfg.search
         front = int(np.argmax(s))
-        gap = pred.s - pred.length - s[front]
-        g_ref = gap_reference(self.members[0].v0, sc)
-        rng = g_ref + self.cfg.lead_range_s * sc.v_desired
-        return gap < (1.2 * rng if self._lead_on else rng)  # hysteresis
+        return lead_in_range(pred.s - pred.length - s[front], self.members[0].v0, self.cfg, self._lead_on)
 
     def _measured(self, t: float, s: np.ndarray, pred: Pred | None) -> list[object]:
         out = []

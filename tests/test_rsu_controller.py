@@ -224,3 +224,39 @@ def test_rsu_core_times_every_decision_and_counts_those_over_the_period():
     # the period is dt = 0.1 s: 50 ms is on time, 150 and 200 ms are late (percentiles by hand)
     core.compute_s = [0.05, 0.15, 0.2]
     assert core.compute_stats() == {"n": 3, "p50": 150.0, "p99": 199.0, "max": 200.0, "over_period": 2}
+
+
+def _first_decision(vehicles: dict, ahead_m: float | None) -> tuple[Decision, GroupFormed]:
+    """The first group's Decision, in a world with a mainline predecessor ahead_m ahead of r0 (None: none)."""
+    ctl = RampController(ControlConfig())
+    ctl.set_demand(1600 / 3600)
+    world = World(vehicles)
+    formed = None
+    for k in range(300):
+        obs = world.obs(k * DT)
+        if ahead_m is not None:  # at constant speed, and no one's IDM leader: the world is the same without it
+            obs["p"] = VehicleObs("p", "main", vehicles["r0"][1] + ahead_m + 33.0 * k * DT, 33.0, 0.0, 0, k * DT, L)
+        out = ctl.step(k * DT, obs)
+        formed = next((e for e in out.events if isinstance(e, GroupFormed)), formed)
+        dec = next((e for e in out.events if isinstance(e, Decision)), None)
+        if dec is not None:
+            return dec, formed
+        world.advance(out.commands)
+    raise AssertionError("no group formed")
+
+
+def test_a_predecessor_beyond_the_lead_range_is_not_in_the_scored_plan():
+    """III-C: prediction and motion control use the same cost "to get consistent results". The
+    tracker leaves a predecessor beyond its lead range (Gap_ref + lead_range_s x v_desired, ~238 m)
+    out of the cost, so the merge-order search must too. Oracle: the same world without that vehicle
+    gives the same choice and the same predicted trajectories; one within range does change them."""
+    veh = {"r0": ("ramp", -205.0, 15.0), "m0": ("main", -420.0, 33.0), "m1": ("main", -495.0, 33.0)}
+    alone, _ = _first_decision(veh, None)
+    for ahead in (300.0, 600.0, 1500.0):
+        dec, formed = _first_decision(veh, ahead)
+        assert formed.predecessor == "p"  # still the group's predecessor (a constraint), not in the cost
+        assert dec.chosen == alone.chosen and dec.chosen_fuel_ml == alone.chosen_fuel_ml
+        for vid in dec.chosen:
+            np.testing.assert_array_equal(dec.predicted_s[vid], alone.predicted_s[vid])
+    near, formed = _first_decision(veh, 150.0)
+    assert formed.predecessor == "p" and near.chosen_fuel_ml != alone.chosen_fuel_ml
