@@ -99,7 +99,8 @@ def test_ideal_run_keeps_gap_min_on_controlled_vehicles(ideal):
 
 
 def test_ramp_vehicles_merge_where_the_plan_put_them(tmp_path):
-    """Scenario 1, seed 2, 120 s (in-process twin: same controllers, same trajectories): a plan spaced
+    """Scenario 1, seed 5, 150 s (in-process twin: same controllers, same trajectories; seed 2 until the
+    search stopped scoring far predecessors, which changed its plans so that none needed the gate): a plan spaced
     on Gap_min = 2 s x v_i0 leaves ramp cars gaps SUMO's lane changer refuses at 33 m/s (it wants
     tau = 1.75 s x v); before the merge gate one ran to the end of the acceleration lane, stopped dead
     there and was hit. Checked on the truth file: nobody reaches the lane end, no Gap_min violation."""
@@ -107,7 +108,7 @@ def test_ramp_vehicles_merge_where_the_plan_put_them(tmp_path):
     from sim_harness.scenario import load_scenario
 
     sc = load_scenario("scenario1")
-    s = run_scenario(sc, "optimal_control_inproc", 2, tmp_path, duration_s=120.0, progress=False, record=False)
+    s = run_scenario(sc, "optimal_control_inproc", 5, tmp_path, duration_s=150.0, progress=False, record=False)
     assert s["control"]["merges_gated"] >= 1
     assert s["safety"]["collisions"] == 0 and s["safety"]["gap_violations_controlled"] == 0
     assert s["safety"]["sumo_warnings"]["emergency_stop"] == 0

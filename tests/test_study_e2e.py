@@ -183,9 +183,11 @@ def test_critical_latency_agrees_with_the_summaries(resumed):
 
 
 def test_a_crashed_run_is_recorded_and_the_rest_go_on(tmp_path):
-    # optimal_control cannot open its router with a missing Zenoh config file: a real failure inside the run
+    # optimal_control's pool worker exits at once: a real failure inside the run (a bad option value, such as
+    # a missing Zenoh config file, is rejected before any run starts)
     study = tmp_path / "crash.toml"
-    study.write_text(TINY.replace("[options]", '[options]\nzenoh_config = "/nonexistent/zenoh.json5"')
+    dead_worker = f"{sys.executable} -c pass"
+    study.write_text(TINY.replace("[options]", f'[options]\npool_cmd = "{dead_worker}"')
                      .replace("latency_ms = [0, 200]", "latency_ms = [0]").replace("duration_s = 30", "duration_s = 5"))
     out = tmp_path / "out"
     r = subprocess.run(_cmd(str(study), "--out", str(out), "--no-progress"), cwd=ROOT, capture_output=True, text=True,
@@ -194,12 +196,12 @@ def test_a_crashed_run_is_recorded_and_the_rest_go_on(tmp_path):
     rows = {x["strategy"]: x for x in pq.read_table(out / "results.parquet").to_pylist()}
     assert rows["no_control"]["status"] == "ok" and rows["no_control"]["mobility_mph"] > 0
     assert rows["optimal_control"]["status"] == "failed"
-    assert "zenoh_config" in rows["optimal_control"]["error"]
+    assert "agents.log" in rows["optimal_control"]["error"]  # RunFailure: a pool worker / agent exited
     fj = json.loads((out / rows["optimal_control"]["run_dir"] / "failed.json").read_text())
-    assert "zenoh_config" in fj["error"] and "Traceback" in fj["traceback"]
+    assert "agents.log" in fj["error"] and "Traceback" in fj["traceback"]
     report = (out / "report.md").read_text()
     assert "## Failed runs" in report and "1 failed" in report
-    assert "failed: UserError: zenoh_config" in r.stderr
+    assert "failed: RunFailure: " in r.stderr
 
 
 def test_a_run_over_its_timeout_is_stopped_cleanly_and_recorded(tmp_path):
