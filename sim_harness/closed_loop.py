@@ -43,7 +43,7 @@ from messages import keys
 from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import RunFailure, UserError
-from messages.impairment import ImpairmentSpec, link_models
+from messages.impairment import DELAY_MAX, ImpairmentSpec, link_models
 from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
 from messages.session import Router, zenoh_config
 from messages.transport import Publisher, PublisherPool, Subscriber
@@ -115,18 +115,17 @@ def check_control_options(o: dict) -> None:
             raise UserError(f"--opt {key}", exc.expected, exc.got) from None
     if "uplink_latency_ms" not in o:
         return
+    for key in (f"{ln}_{q}_ms" for ln in ("uplink", "downlink") for q in ("latency", "jitter")):
+        if not 0.0 <= o[key] <= DELAY_MAX * 1000.0:  # in ms here; messages.impairment checks in s
+            raise UserError(f"--opt {key}", f"a number in [0, {DELAY_MAX * 1000.0:g}] ms", o[key])
     try:
         impairment_from_options(o)
-    except UserError as exc:  # "--opt.uplink.latency_s" (messages.impairment, s) -> "--opt uplink_latency_ms"
+    except UserError as exc:  # "--opt.uplink.loss_rate" (messages.impairment) -> "--opt uplink_loss_rate"
         m = re.fullmatch(r"--opt\.(uplink|downlink)\.(\w+)", exc.field)
         if m is None:
             raise
-        link, name = m.groups()
-        if name in ("latency_s", "jitter_s"):
-            key = f"{link}_{name[:-2]}_ms"
-            ms = re.sub(r"-?\d+(?:\.\d+)?(?:e-?\d+)?", lambda n: f"{float(n.group()) * 1000:g}", exc.expected)
-            raise UserError(f"--opt {key}", f"{ms} ms", o[key]) from None
-        raise UserError(f"--opt {link}_{name}", exc.expected, exc.got) from None
+        name = {"latency_s": "latency_ms", "jitter_s": "jitter_ms"}.get(m.group(2), m.group(2))  # (uniform jitter)
+        raise UserError(f"--opt {m.group(1)}_{name}", exc.expected, exc.got) from None
 
 
 def rsu_config(run: RunContext) -> dict:

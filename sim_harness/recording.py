@@ -645,12 +645,7 @@ class Recorder:
         elif delivered_t is None:
             raise ValueError("log_v2x delivered_t: expected a time for a delivered message")
         # hot path (one call per message): convert in bulk at flush time
-        entry = (kind, step, t, vid, seq, sent_t, delivered_t, dropped)
-        with self._lock:
-            if self._closed:
-                return
-            self._maybe_flush(int(step))
-            self._buf.v2x.append(entry)
+        self._append(step, "v2x", (kind, step, t, vid, seq, sent_t, delivered_t, dropped))
 
     def log_cmd_age(self, step: int, t: float, ids: list[str], age_s: np.ndarray) -> None:
         """Age (s) of each vehicle's last received command; NaN = none received yet."""
@@ -660,11 +655,7 @@ class Recorder:
         age = np.asarray(age_s, dtype=np.float64)
         if age.shape != ids_a.shape:
             raise ValueError(f"log_cmd_age age_s: expected shape {ids_a.shape}, got {age.shape}")
-        with self._lock:
-            if self._closed:
-                return
-            self._maybe_flush(int(step))
-            self._buf.cmd_age.append((int(step), _ns(t), ids_a, age))
+        self._append(step, "cmd_age", (int(step), _ns(t), ids_a, age))
 
     def log_decision(
         self,
@@ -701,11 +692,7 @@ class Recorder:
             "pred_t": pt,
             "pred_s": plans,
         }
-        with self._lock:
-            if self._closed:
-                return
-            self._maybe_flush(record["step"])
-            self._buf.decisions.append(record)
+        self._append(record["step"], "decisions", record)
 
     def log_leader(self, step: int, t: float, leader: str | None) -> None:
         """Current ramp leader (written on change); None = no leader."""
@@ -724,25 +711,22 @@ class Recorder:
     def log_leader_mark(self, step: int, t: float, x: float, y: float) -> None:
         """The ramp leader's position as this process knows it (the RSU: from its latest BSM), for a
         recording without vehicle frames; one with frames draws `/world/leader` from them."""
-        if self._closed:
-            return
-        with self._lock:
-            if self._closed:
-                return
-            self._maybe_flush(int(step))
-            self._buf.leader_marks.append((int(step), _ns(t), float(x), float(y)))
+        self._append(step, "leader_marks", (int(step), _ns(t), float(x), float(y)))
 
     def log_inflow(self, step: int, t: float, q_suggested_veh_h: float, q_achieved_veh_h: float) -> None:
         """Inflow regulation: the RSU's suggested ramp inflow versus the achieved one (veh/h)."""
-        if self._closed:
-            return
+        self._append(step, "inflow", (int(step), _ns(t), float(q_suggested_veh_h), float(q_achieved_veh_h)))
+
+    # -- flushing ----------------------------------------------------------------------------------
+    def _append(self, step: int, rows: str, row: object) -> None:
+        """Buffer one row in `_Buffers.<rows>` at `step` (flushing first when a batch is due); a no-op
+        once closed."""
         with self._lock:
             if self._closed:
                 return
             self._maybe_flush(int(step))
-            self._buf.inflow.append((int(step), _ns(t), float(q_suggested_veh_h), float(q_achieved_veh_h)))
+            getattr(self._buf, rows).append(row)
 
-    # -- flushing ----------------------------------------------------------------------------------
     def _maybe_flush(self, step: int) -> None:
         if self._flush_base is None:
             self._flush_base = step

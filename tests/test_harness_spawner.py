@@ -10,10 +10,11 @@ import sys
 import pytest
 
 from messages.errors import RunFailure, UserError
+from messages.session import free_port, loopback_endpoint
 from sim_harness.spawner import AgentSpawner
 from vehicle_agent import process as agent_process
 
-CONF = {"site": "sr91", "seed": 7, "clock": "lockstep", "connect": ["tcp/127.0.0.1:7447"],
+CONF = {"site": "sr91", "seed": 7, "clock": "lockstep", "connect": [loopback_endpoint(free_port())],  # never opened
         "impairment": {"uplink": {"latency_s": 0.05, "jitter_dist": "normal"}}, "stats_file": "runs/a b/x.jsonl"}
 
 
