@@ -12,6 +12,10 @@ import threading
 import time
 
 CLOCKS = ("lockstep", "realtime")
+# How far ahead of a receiver's clock a message's own time may be: realtime hosts' clocks differ by
+# their NTP error (ms on a LAN). Beyond it a message is refused as "future" (a forgery, a broken
+# clock): a command dated later would count as fresh for ever, a BSM would move the RSU's period.
+CLOCK_SKEW_TOL_S = 0.05  # s
 
 
 class LockstepClock:

@@ -114,6 +114,28 @@ def zenoh_config(
     return cfg
 
 
+def unbindable(endpoint: str) -> str | None:
+    """Why a router could not listen on a `tcp/HOST:PORT` endpoint here (None: it can, now).
+
+    A probe bind and close, so a bad endpoint fails before a run touches anything; other
+    protocols are left to Zenoh."""
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tcp":
+        return None
+    host, sep, port = addr.split("#")[0].rpartition(":")
+    host = host.strip("[]")
+    if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
+        return "the port must be a number in [0, 65535]"
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a listening server does
+            s.bind((host, int(port)))
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    return None
+
+
 def configured_endpoints(cfg: zenoh.Config, field: str = "listen") -> list[str]:
     """The `listen` or `connect` endpoints a config will use for its mode."""
     value = json.loads(cfg.get_json(f"{field}/endpoints"))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import queue
 import signal
 import sys
@@ -28,7 +29,7 @@ import numpy as np
 import zenoh
 
 from messages import keys
-from messages.clock import LockstepClock, WallClock
+from messages.clock import CLOCK_SKEW_TOL_S, LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, link_models
@@ -47,7 +48,8 @@ TIME_EPS = 1e-9  # s
 POLL_S = 0.001  # s (wall); realtime: how often the RSU looks for newly delivered BSMs
 BATCH_WAIT_S = 0.02  # s (wall); realtime: longest wait for the rest of a period's BSMs
 WARM_UP_BUDGET_S = 2.5  # s (wall); realtime: gain-cache warm-up at start, inside the harness's start slack
-STATS_FILE = "rsu_stats.json"
+STATS_FILE = "rsu_stats.json"  # (conf "stats_file": a restarted RSU's own, beside its predecessor's)
+STATS_EVERY_S = 1.0  # s (sim) between rsu_stats writes
 DECISIONS_FILE = "decisions.jsonl"
 
 
@@ -132,7 +134,9 @@ class RsuCore:
         return cmds, out.events
 
     def _command(self, vid: str, accel: float, mode: str, plan: int, t: float) -> AccelCommand:
-        seq = self._cmd_seq.get(vid, -1) + 1
+        # A command's seq is at least its control step index: a restarted RSU (which remembers no
+        # seq) continues above its predecessor's, so agents take its commands at once.
+        seq = max(self._cmd_seq.get(vid, -1) + 1, round(t / self.dt))
         self._cmd_seq[vid] = seq
         self.stats["cmd_sent"] += 1
         return AccelCommand(vid=vid, accel=accel, issued_at=t, valid_until=t + self.cmd_validity_s, plan_id=plan,
@@ -173,7 +177,10 @@ class RsuNode:
         self._lost: set[str] = set()  # liveliness DELETE seen, not yet applied
         self._back: set[str] = set()
         self._events: queue.SimpleQueue = queue.SimpleQueue()
-        self._decisions = open(out_dir / DECISIONS_FILE, "a") if out_dir else None
+        # line-buffered: a killed RSU leaves every event it decided on (SIGKILL skips close)
+        self._decisions = open(out_dir / DECISIONS_FILE, "a", buffering=1) if out_dir else None
+        self._stats_path = out_dir / conf.get("stats_file", STATS_FILE) if out_dir else None
+        self._stats_due = 0.0  # sim s of the next rsu_stats write (every STATS_EVERY_S, and at close)
         self.bsms: ImpairedSubscriber[Bsm] = ImpairedSubscriber(
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
             clock="sim" if self.lockstep else "wall", rejects=self.rejects,
@@ -232,7 +239,11 @@ class RsuNode:
     def _deliver(self, now: float | None) -> float:
         """Hand what the uplink model says is due to the table; the newest BSM time delivered."""
         newest = -math.inf
+        clock_now = self.clock.now()
         for bsm in self.bsms.pop_due(now):
+            if bsm.sim_time > clock_now + CLOCK_SKEW_TOL_S:  # (lockstep holds such a one until then)
+                self.rejects.add("future")
+                continue
             self.core.deliver(bsm)
             newest = max(newest, bsm.sim_time)
             if self.rec is not None:
@@ -257,7 +268,19 @@ class RsuNode:
             self._announce(ev)
         if self.rec is not None:
             self.rec.step(t, events)
+        if t >= self._stats_due:
+            self._stats_due = t + STATS_EVERY_S
+            self.write_stats()
         return {c.vid: c.seq for c in cmds}
+
+    def write_stats(self, final: bool = False) -> None:
+        """rsu_stats.json as of now, replaced atomically: a killed RSU leaves its figures up to
+        its last write (at most STATS_EVERY_S of sim time old)."""
+        if self._stats_path is None:
+            return
+        tmp = self._stats_path.with_name(self._stats_path.name + ".tmp")
+        tmp.write_text(json.dumps(self.summary(final), indent=2, sort_keys=True, default=float))
+        os.replace(tmp, self._stats_path)
 
     def _announce(self, ev: object) -> None:
         if isinstance(ev, GroupFormed):
@@ -315,8 +338,10 @@ class RsuNode:
                 self._decide(pending, None)
                 period, pending = pending, None
 
-    def summary(self) -> dict:
-        ages = sorted(self.core.table.ages)
+    def summary(self, final: bool = True) -> dict:
+        """The RSU's figures; not `final` (the periodic writes): without the age-of-information
+        percentiles, which sort every age of the run so far."""
+        ages = sorted(self.core.table.ages) if final else []
         notice = sorted(self.stats["lost_notice_ms"])
         return {
             "controller": self.core.ctrl.stats(),
@@ -346,8 +371,7 @@ class RsuNode:
             pub.close()
         if self._decisions is not None:
             self._decisions.close()
-        if self.out_dir is not None:
-            (self.out_dir / STATS_FILE).write_text(json.dumps(self.summary(), indent=2, sort_keys=True, default=float))
+        self.write_stats(final=True)
 
 
 class RsuRecording:

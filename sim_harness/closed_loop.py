@@ -33,7 +33,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +45,7 @@ from messages.codec import RejectCounter
 from messages.errors import RunFailure, UserError
 from messages.impairment import DELAY_MAX, ImpairmentSpec, link_models
 from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
-from messages.session import Router, zenoh_config
+from messages.session import Router, configured_endpoints, unbindable, zenoh_config
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
@@ -62,6 +62,9 @@ RSU_START_TIMEOUT_S = 30.0  # s (wall)
 REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
 AGENT_STATS_FILE = "agent_stats.jsonl"
 MAX_POOL_WORKERS = 64  # -  pooled worker processes (several hosts' worth)
+REALTIME_SILENT_S = 1.0  # s (sim); realtime: an agent whose newest action is older is hung (killed, SUMO drives)
+RSU_STATS_FILE = "rsu_stats.json"  # (rsu.process.STATS_FILE) the first RSU's; a restarted one's:
+RSU_RESTART_STATS = "rsu_stats.restart{n}.json"
 CMD_LOG_WAIT_S = 2.0  # s (wall); lockstep recording: at most this for the step's commands to be seen
 IMPAIR_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "burst_len")
 
@@ -106,13 +109,23 @@ def check_control_options(o: dict) -> None:
         raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
     if o.get("pool_cmd") and o.get("placement") != "pooled":
         raise UserError("--opt pool_cmd", "placement=pooled (a pool command starts pool workers)", o.get("placement"))
+    for key in ("kill_agent_at", "freeze_agent_at"):
+        if o.get(key, -1.0) >= 0 and o.get("placement") != "process":
+            raise UserError(f"--opt {key}", "placement=process (a pooled agent has no process of its own)",
+                            f"placement={o.get('placement')}")
     if o.get("router_listen") or o.get("zenoh_config"):  # built, not opened: the endpoint and the file are checked
+        key = "router_listen" if o.get("router_listen") else "zenoh_config"
         try:
-            zenoh_config("router", listen=[o["router_listen"]] if o.get("router_listen") else None,
-                         config_file=o.get("zenoh_config") or None)
+            cfg = zenoh_config("router", listen=[o["router_listen"]] if o.get("router_listen") else None,
+                               config_file=o.get("zenoh_config") or None)
         except UserError as exc:
             key = "zenoh_config" if exc.field.startswith("zenoh_config") else "router_listen"
             raise UserError(f"--opt {key}", exc.expected, exc.got) from None
+        for ep in configured_endpoints(cfg, "listen"):  # a probe bind: the router could not listen there
+            why = unbindable(ep)
+            if why is not None:
+                raise UserError(f"--opt {key}", "an endpoint the site router can listen on here, like "
+                                "tcp/127.0.0.1:PORT", f"{ep} ({why})")
     if "uplink_latency_ms" not in o:
         return
     for key in (f"{ln}_{q}_ms" for ln in ("uplink", "downlink") for q in ("latency", "jitter")):
@@ -126,6 +139,38 @@ def check_control_options(o: dict) -> None:
             raise
         name = {"latency_s": "latency_ms", "jitter_s": "jitter_ms"}.get(m.group(2), m.group(2))  # (uniform jitter)
         raise UserError(f"--opt {m.group(1)}_{name}", exc.expected, exc.got) from None
+
+
+# merge_rsu_stats: state and distribution figures are the newest RSU's; these are the largest of any
+_RSU_LATEST = {"groups_live", "controlled", "leader", "q_suggested", "cache_entries", "cache_mb", "aoi_p50_ms",
+               "aoi_p99_ms", "warm_up_s", "warm_up_sizes", "p50", "p99", "search_ms_mean", "pending"}
+_RSU_MAX = {"max", "search_ms_max", "lost_notice_ms_max"}
+
+
+def merge_rsu_stats(parts: list[dict]) -> dict:
+    """The figures of the RSU processes of one run (the first, then each restart), as one: counts
+    add up; maxima take the largest; state and percentiles are the newest process's."""
+    def merge(a, b, key: str | None):
+        if isinstance(a, dict) and isinstance(b, dict):
+            return {k: merge(a[k], b[k], k) if k in a and k in b else b.get(k, a.get(k)) for k in {**a, **b}}
+        if a is None or b is None or key in _RSU_LATEST:
+            return b if b is not None else a
+        if key in _RSU_MAX:
+            return max(a, b)
+        if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+            return a + b
+        return b
+
+    parts = [p for p in parts if p]
+    if not parts:
+        return {}
+    out = parts[0]
+    for p in parts[1:]:
+        out = merge(out, p, None)
+    ctrl = out.get("controller", {})
+    if len(parts) > 1 and ctrl.get("decisions"):
+        ctrl["search_ms_mean"] = ctrl.get("search_ms_sum", 0.0) / ctrl["decisions"]
+    return out
 
 
 def rsu_config(run: RunContext) -> dict:
@@ -288,6 +333,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         "router_listen": (str, "", "site router endpoint (default tcp/127.0.0.1:<free port>); another host's agents need a reachable one"),
         "pool_cmd": (str, "", "command that starts a pool worker (pooled), e.g. 'ssh hostB ~/ecoramp/.venv/bin/ecoramp agent'"),
         "kill_agent_at": (float, -1.0, "robustness: SIGKILL one controlled agent at this sim time (s)"),
+        "freeze_agent_at": (float, -1.0, "robustness: SIGSTOP one controlled agent at this sim time (s): a hung agent"),
         "kill_rsu_at": (float, -1.0, "robustness: SIGKILL the RSU at this sim time (s)"),
         "restart_rsu_after": (float, -1.0, "robustness: restart a killed RSU after this many sim s"),
         **_impairment_options(),
@@ -366,16 +412,17 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         # metrics, recording) is the harness's own
         self.phase_wall: dict[str, float] = defaultdict(float)
 
-    def _start_rsu(self, warm_up_budget_s: float | None = None) -> None:
+    def _start_rsu(self, warm_up_budget_s: float | None = None, restart: int = 0) -> None:
         """Start the RSU and wait for its token; `warm_up_budget_s`: its realtime gain-cache budget
-        (None: the RSU's default)."""
+        (None: the RSU's default); `restart`: 0 for the first RSU, n for its n-th restart."""
         self.inbox.rsu_alive = False
         conf = self.rsu_conf if warm_up_budget_s is None else {**self.rsu_conf, "warm_up_budget_s": warm_up_budget_s}
+        conf = {**conf, "stats_file": RSU_STATS_FILE if restart == 0 else RSU_RESTART_STATS.format(n=restart)}
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
                "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")
         self.rsu = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._rsu_log, stderr=self._rsu_log,
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1"}, process_group=0)  # (as the agents)
         if not self.inbox.wait(lambda: self.inbox.rsu_alive or self.rsu.poll() is not None, RSU_START_TIMEOUT_S) \
                 or not self.inbox.rsu_alive:
             raise RunFailure(f"the RSU process did not start; see {self.out / 'rsu.log'}")
@@ -592,18 +639,27 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.counters["realtime_overruns"] += 1
         with self.inbox.cv:
             acts = {v: self.inbox.actions[v] for v in driven if v in self.inbox.actions}
+        # A hung agent (alive to Zenoh until its lease ends) must not leave its last action replayed:
+        # one silent for REALTIME_SILENT_S is dead to us, and its vehicle goes back to SUMO.
+        oldest = k - round(REALTIME_SILENT_S / world.dt)
+        for vid in sorted(v for v, a in acts.items() if a.step < oldest):
+            del acts[vid]
+            self.spawner.kill(vid)
+            self._orphan(world, vid, "timeout")
         self._apply(world, acts)
 
     # --- robustness hooks (for tests and demos) ------------------------------------------------
     def _chaos(self, world, t: float) -> None:
         o = self.run.options
-        if 0 <= o["kill_agent_at"] <= t and not self.kills:
-            with self.inbox.cv:
-                commanded = sorted(v for v, a in self.inbox.actions.items() if a.mode == "commanded" and v in self.driven)
-            if commanded:
-                vid = commanded[0]
-                pid = self.spawner.kill(vid)
-                self.kills.append({"vid": vid, "t": t, "pid": pid, "wall": time.time()})
+        for key, sig in (("kill_agent_at", signal.SIGKILL), ("freeze_agent_at", signal.SIGSTOP)):
+            if 0 <= o[key] <= t and not any(k["signal"] == sig.name for k in self.kills):
+                with self.inbox.cv:
+                    commanded = sorted(v for v, a in self.inbox.actions.items()
+                                       if a.mode == "commanded" and v in self.driven)
+                if commanded:
+                    vid = commanded[0]
+                    pid = self.spawner.kill(vid, sig)
+                    self.kills.append({"vid": vid, "t": t, "pid": pid, "signal": sig.name, "wall": time.time()})
         if 0 <= o["kill_rsu_at"] <= t and self._rsu_killed_at is None and self.rsu is not None:
             self.rsu.kill()
             self.rsu.wait()
@@ -611,7 +667,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.inbox.wait(lambda: not self.inbox.rsu_alive, 2.0)
         if (self._rsu_killed_at is not None and o["restart_rsu_after"] >= 0
                 and t >= self._rsu_killed_at + o["restart_rsu_after"] and not self.inbox.rsu_alive):
-            self._start_rsu(warm_up_budget_s=0.0)  # mid-run the loop waits for it: no warm-up
+            # mid-run the loop waits for it: no warm-up
+            self._start_rsu(warm_up_budget_s=0.0, restart=self.counters["rsu_restarts"] + 1)
             self.counters["rsu_restarts"] += 1
 
     # --- the end ------------------------------------------------------------------------------
@@ -619,7 +676,10 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.close()
         if not hasattr(self, "spawner"):  # stopped (or failed) while starting up: nothing ran
             return {"run": {"startup_incomplete": True}}
-        rsu = _read_json(self.out / "rsu_stats.json")
+        # a restarted RSU counts from zero: the site's figures are its processes' together
+        restarts = self.counters.get("rsu_restarts", 0)
+        rsu = merge_rsu_stats([_read_json(self.out / (RSU_STATS_FILE if n == 0 else RSU_RESTART_STATS.format(n=n)))
+                               for n in range(restarts + 1)])
         agents = _read_jsonl(self.out / AGENT_STATS_FILE)
         down = defaultdict(int)
         for a in agents:
@@ -649,7 +709,9 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 "aoi_p50_ms": rsu.get("aoi_p50_ms"),
                 "aoi_p99_ms": rsu.get("aoi_p99_ms"),
                 "rejected": {"harness": self.rejects.as_dict(), "rsu": rsu.get("rejected", {}),
-                             "agents": sum(a.get("rejected", 0) for a in agents)},
+                             "agents": sum(a.get("rejected", 0) for a in agents),
+                             "agents_by_reason": dict(sorted(sum((Counter(a.get("rejected_by_reason", {}))
+                                                                  for a in agents), Counter()).items()))},
                 "impairment": self.spec.to_dict(),
             },
             "control": {

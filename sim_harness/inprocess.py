@@ -93,7 +93,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
         for vid, sense in senses.items():  # 3. agents act
             ag = self.agents[vid]
             for cmd in ag.inbox.pop_due(t + TIME_EPS):
-                ag.core.on_command(cmd)
+                ag.core.on_command(cmd, t + TIME_EPS)
             d = ag.core.decide(sensing_of(sense))
             acts[vid] = Action(step=k, vid=vid, accel=d.accel, mode=d.mode, cmd_seq=d.cmd_seq, cmd_age_s=d.cmd_age_s)
         self._apply(world, acts)

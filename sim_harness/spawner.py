@@ -72,8 +72,10 @@ class AgentSpawner:
 
     def _popen(self, extra: list[str]) -> subprocess.Popen:
         try:
+            # its own process group: a terminal's Ctrl-C reaches the harness alone, which stops its
+            # children in order (children dying of it first looked like a failed run)
             return subprocess.Popen(self.command(extra), stdin=subprocess.PIPE, stdout=self._log, stderr=self._log,
-                                    env=_child_env())
+                                    env=_child_env(), process_group=0)
         except OSError as exc:  # not found, not executable
             if self._custom:
                 raise UserError("--opt pool_cmd", "a command that can be started", f"{self._base[0]}: {exc.strerror}") from None
@@ -90,7 +92,7 @@ class AgentSpawner:
             loads[w] += 1
         w = loads.index(min(loads))
         self._where[vid] = w
-        self._send(self._workers[w], f"spawn {vid}")
+        self._send(w, f"spawn {vid}")
 
     def worker_of(self, vid: str) -> str | None:
         """The pool worker hosting an agent (pooled), else None."""
@@ -106,7 +108,7 @@ class AgentSpawner:
             return
         w = self._where.pop(vid, None)
         if w is not None:
-            self._send(self._workers[w], f"stop {vid}")
+            self._send(w, f"stop {vid}")
 
     def kill(self, vid: str, sig: int = signal.SIGKILL) -> int | None:
         """Kill one agent's process (robustness tests). Returns its pid."""
@@ -154,15 +156,15 @@ class AgentSpawner:
         self._stopping = []
         self._log.close()
 
-    @staticmethod
-    def _send(p: subprocess.Popen, line: str) -> None:
+    def _send(self, w: int, line: str) -> None:
+        p = self._workers[w]
         assert p.stdin is not None
         try:
             p.stdin.write((line + "\n").encode())
             p.stdin.flush()
         except (BrokenPipeError, OSError):
-            raise RunFailure(f"pool worker {' '.join(p.args[:3]) if isinstance(p.args, list) else p.args} exited "
-                             f"(code {p.poll()}); see agents.log") from None
+            raise RunFailure(f"pool worker {self.worker_names[w]} (pid {p.pid}) exited (code {p.poll()}); "
+                             f"see {self._log.name}") from None
 
 
 def _close_stdin(p: subprocess.Popen) -> None:

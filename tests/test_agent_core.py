@@ -9,6 +9,7 @@ import pytest
 from messages.schema import AccelCommand, Bsm
 from rsu.belief import MAX_EXTRAPOLATION_S, VehicleTable
 from rsu.params import ACC_MAX, ACC_MIN
+from messages.clock import CLOCK_SKEW_TOL_S
 from vehicle_agent.core import AgentConfig, AgentCore, Sensing
 
 
@@ -39,42 +40,65 @@ def test_no_command_is_autonomous_idm():
 
 def test_fresh_command_is_followed_and_clipped():
     core = AgentCore(AgentConfig(vid="r000001"))
-    core.on_command(cmd(0, 1.2, t=5.0))
+    core.on_command(cmd(0, 1.2, t=5.0), 5.0)
     d = core.decide(sense(5.0))
     assert (d.mode, d.accel, d.cmd_seq, d.cmd_age_s) == ("commanded", 1.2, 0, 0.0)
-    core.on_command(cmd(1, 9.0, t=5.1))
+    core.on_command(cmd(1, 9.0, t=5.1), 5.1)
     assert core.decide(sense(5.1)).accel == ACC_MAX  # vehicle limits beat a wild command
 
 
 def test_stale_command_falls_back_and_release_goes_autonomous():
     core = AgentCore(AgentConfig(vid="r000001", cmd_timeout_s=0.3))
-    core.on_command(cmd(0, 1.0, t=5.0, valid=1.0))
+    core.on_command(cmd(0, 1.0, t=5.0, valid=1.0), 5.0)
     assert core.decide(sense(5.3)).mode == "commanded"  # exactly at the timeout: still fresh
     d = core.decide(sense(5.31))
     assert d.mode == "fallback" and d.cmd_seq == -1
-    core.on_command(cmd(1, 0.0, t=5.4, mode="release"))
+    core.on_command(cmd(1, 0.0, t=5.4, mode="release"), 5.4)
     assert core.decide(sense(5.4)).mode == "autonomous"
     assert core.steps == {"commanded": 1, "fallback": 1, "autonomous": 1}
 
 
 def test_valid_until_bounds_freshness_too():
     core = AgentCore(AgentConfig(vid="r000001", cmd_timeout_s=1.0))
-    core.on_command(cmd(0, 1.0, t=5.0, valid=0.2))
+    core.on_command(cmd(0, 1.0, t=5.0, valid=0.2), 5.0)
     assert core.decide(sense(5.25)).mode == "fallback"
 
 
 def test_no_fallback_keeps_the_stale_command():
     core = AgentCore(AgentConfig(vid="r000001", fallback=False))
-    core.on_command(cmd(0, -1.5, t=5.0))
+    core.on_command(cmd(0, -1.5, t=5.0), 5.0)
     d = core.decide(sense(9.0))
     assert d.mode == "commanded" and d.accel == -1.5 and d.cmd_age_s == pytest.approx(4.0)
 
 
 def test_older_command_never_overrides_newer():
     core = AgentCore(AgentConfig(vid="r000001"))
-    core.on_command(cmd(5, 0.5, t=5.0))
-    core.on_command(cmd(3, -2.0, t=4.8))  # reordered by jitter
+    core.on_command(cmd(5, 0.5, t=5.0), 5.0)
+    assert core.on_command(cmd(3, -2.0, t=4.8), 5.0) == "stale_seq"  # reordered by jitter
     assert core.decide(sense(5.0)).accel == 0.5
+    # still refused once the newer one has expired: it was issued before it
+    assert core.on_command(cmd(4, -2.0, t=4.9), 6.0) == "stale_seq"
+    assert core.decide(sense(6.0)).mode == "fallback"
+
+
+def test_a_future_dated_command_is_refused():
+    """Held as fresh for ever (negative age), it would drive the car: no clock of the site makes one."""
+    core = AgentCore(AgentConfig(vid="r000001"))
+    assert core.on_command(cmd(2**62, -10.0, t=505.0, valid=1.0), 5.0) == "future"
+    assert core.decide(sense(5.0)).mode == "autonomous"
+    assert core.on_command(cmd(0, 1.0, t=5.0 + CLOCK_SKEW_TOL_S), 5.0) is None  # within the clocks' skew
+
+
+def test_a_bogus_seq_locks_control_out_no_longer_than_its_validity():
+    """A command with a huge seq (a forgery, or the seq of an RSU before a restart) is superseded
+    by a later-issued one once it has expired, whatever that one's seq."""
+    core = AgentCore(AgentConfig(vid="r000001", cmd_timeout_s=0.3))
+    assert core.on_command(cmd(2**62, 0.0, t=5.0, mode="release"), 5.0) is None
+    assert core.on_command(cmd(51, 1.0, t=5.1), 5.1) == "stale_seq"  # the bogus one is still valid
+    assert core.decide(sense(5.1)).mode == "autonomous"
+    assert core.on_command(cmd(54, 1.0, t=5.31), 5.31) is None  # expired at 5.3: control is back
+    d = core.decide(sense(5.31))
+    assert (d.mode, d.accel, d.cmd_seq) == ("commanded", 1.0, 54)
 
 
 def test_bsm_period_on_a_float_grid():

@@ -180,7 +180,7 @@ def test_pooled_placement_gives_byte_identical_trajectories(ideal, tmp_path):
     assert (tmp_path / "trajectories.parquet").read_bytes() == (out / "trajectories.parquet").read_bytes()
     for k in ("bsm_sent", "bsm_delivered", "cmd_sent", "cmd_delivered"):
         assert p["v2x"][k] == s["v2x"][k] > 0, k
-    assert p["v2x"]["rejected"] == {"harness": {}, "rsu": {}, "agents": 0}
+    assert p["v2x"]["rejected"] == {"harness": {}, "rsu": {}, "agents": 0, "agents_by_reason": {}}
     assert p["control"]["decisions"] == s["control"]["decisions"]
 
 
@@ -200,6 +200,22 @@ def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     assert rsu["warm_up_s"] > 0 and 1 <= rsu["warm_up_sizes"] <= rsu["controller"]["cache_entries"]
     assert v["cmd_age_p99_ms"] < 300.0  # the agents' command timeout
     assert r["realtime_overruns"] <= 0.05 * s["run"]["steps"]
+
+
+def test_realtime_hung_agent_is_declared_dead_and_its_vehicle_goes_back_to_sumo(tmp_path):
+    """SIGSTOP of an agent (realtime): Zenoh sees it alive until its lease ends, but its last action
+    must not be replayed: silent for REALTIME_SILENT_S, it is killed and SUMO drives its vehicle."""
+    from sim_harness.closed_loop import REALTIME_SILENT_S
+
+    s = run(tmp_path, 30.0, "clock=realtime", "freeze_agent_at=15")
+    r = s["robustness"]
+    (freeze,) = r["kills"]
+    assert freeze["signal"] == "SIGSTOP" and freeze["pid"] > 0
+    assert r["agents_timeout"] == 1 and r["agents_lost"] == 0
+    traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
+    victim = traj[(traj["vid"] == freeze["vid"]) & (traj["t"] > freeze["t"] + REALTIME_SILENT_S + 0.3)]
+    assert len(victim) and (victim["mode"] == "sumo").all(), victim["mode"].value_counts().to_dict()
+    assert s["safety"]["collisions"] == 0 and s["run"]["partial"] is False
 
 
 @pytest.mark.slow
@@ -224,7 +240,7 @@ def test_lockstep_is_deterministic_across_runs(tmp_path):
 def test_killed_agent_is_noticed_and_the_run_goes_on(tmp_path):
     s = run(tmp_path, 45.0, "kill_agent_at=20")
     r = s["robustness"]
-    assert len(r["kills"]) == 1 and r["agents_lost"] == 1
+    assert len(r["kills"]) == 1 and r["kills"][0]["signal"] == "SIGKILL" and r["agents_lost"] == 1
     assert r["rsu_lost_notice_ms_max"] is not None and r["rsu_lost_notice_ms_max"] < 500.0
     assert s["run"]["partial"] is False and s["safety"]["collisions"] == 0
     traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
@@ -245,6 +261,24 @@ def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path, placeme
     after = traj[traj["t"] > 40.0]
     assert "commanded" in set(after["mode"])
     assert s["safety"]["collisions"] == 0
+    # The restarted RSU regroups vehicles its predecessor had commanded: they follow its commands
+    # from its first decision on (its seqs continue above the old ones; it remembers none).
+    groups = [json.loads(ln) for ln in (tmp_path / "decisions.jsonl").read_text().splitlines()]
+    regrouped = [(g["t"], v) for g in groups if g["type"] == "group" and g["t"] >= 30.0
+                 for v in g["main"] + g["ramp"]
+                 if (traj[(traj["vid"] == v) & (traj["t"] < 25.0)]["mode"] == "commanded").any()]
+    assert regrouped, "no vehicle of the old RSU's groups was regrouped: the check below would be empty"
+    for t0, v in regrouped:
+        modes = traj[(traj["vid"] == v) & (traj["t"] > t0 + 0.05) & (traj["t"] < t0 + 2.0)]["mode"]
+        assert len(modes) and (modes == "commanded").all(), (v, t0, modes.value_counts().to_dict())
+    # the killed RSU's work is on record too: its events (line-buffered) and its figures (each 1 s)
+    formed = [g["t"] for g in groups if g["type"] == "group"]
+    assert any(t < 25.0 for t in formed) and any(t >= 30.0 for t in formed)
+    first = json.loads((tmp_path / "rsu_stats.json").read_text())
+    second = json.loads((tmp_path / "rsu_stats.restart1.json").read_text())
+    assert first["controller"]["groups"] == sum(t < 25.0 for t in formed)
+    assert s["control"]["groups"] == first["controller"]["groups"] + second["controller"]["groups"] == len(formed)
+    assert s["v2x"]["cmd_sent"] == first["cmd_sent"] + second["cmd_sent"]
 
 
 def test_a_killed_harness_leaves_no_orphans(tmp_path):

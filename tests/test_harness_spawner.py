@@ -58,7 +58,9 @@ def test_pool_worker_that_exits_at_once_is_a_run_failure(tmp_path):
         sp._workers[0].wait(timeout=10)
         with pytest.raises(RunFailure) as exc:
             sp.spawn("m000001")
-        assert "exited (code 0)" in str(exc.value) and "agents.log" in str(exc.value)
+        msg = str(exc.value)
+        assert "pool worker w0" in msg and "exited (code 0)" in msg and str(tmp_path / "agents.log") in msg
+        assert sys.executable not in msg  # not its command line (with pool_cmd: the whole config)
     finally:
         sp.close()
 

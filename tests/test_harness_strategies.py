@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -151,6 +152,13 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"pool_cmd": "ssh b ecoramp agent"}, "--opt pool_cmd", "placement=pooled"),
     ("optimal_control", {"router_listen": "bogus"}, "--opt router_listen", "Zenoh endpoints"),
     ("optimal_control", {"zenoh_config": "/nonexistent/z.json5"}, "--opt zenoh_config", "Zenoh JSON5 config"),
+    # parsed by Zenoh, but no router could listen there: probed before the run directory is touched
+    ("optimal_control", {"router_listen": "tcp/127.0.0.1:99999"}, "--opt router_listen", "can listen on"),
+    ("optimal_control", {"router_listen": "tcp/192.0.2.1:7447"}, "--opt router_listen", "can listen on"),
+    ("optimal_control", {"zenoh_config": "LISTEN_FILE"}, "--opt zenoh_config", "can listen on"),
+    # a pooled agent has no process of its own to kill or freeze
+    ("optimal_control", {"placement": "pooled", "kill_agent_at": 20}, "--opt kill_agent_at", "placement=process"),
+    ("optimal_control", {"placement": "pooled", "freeze_agent_at": 20}, "--opt freeze_agent_at", "placement=process"),
     # the user's key and unit, not messages.impairment's (uplink.latency_s, in s)
     ("optimal_control", {"uplink_latency_ms": -100}, "--opt uplink_latency_ms", "[0, 60000] ms"),
     ("optimal_control_inproc", {"downlink_jitter_ms": 1e9}, "--opt downlink_jitter_ms", "[0, 60000] ms"),
@@ -161,6 +169,18 @@ def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, st
     """A typo aimed at an existing run directory must not clear it: every option check runs in
     resolve_options, before run_scenario deletes the previous run's outputs or starts SUMO."""
     (tmp_path / "summary.json").write_text("{\"previous\": true}")
+    if opt.get("zenoh_config") == "LISTEN_FILE":  # a config file whose listen endpoint is taken
+        with socket.socket() as taken:
+            taken.bind(("127.0.0.1", 0))
+            taken.listen()
+            zfile = tmp_path.parent / f"{tmp_path.name}-z.json5"
+            zfile.write_text('{listen: {endpoints: ["tcp/127.0.0.1:%d"]}}' % taken.getsockname()[1])
+            _fails_untouched(tmp_path, strategy, {"zenoh_config": str(zfile)}, field, words)
+        return
+    _fails_untouched(tmp_path, strategy, opt, field, words)
+
+
+def _fails_untouched(tmp_path, strategy, opt, field, words):
     with pytest.raises(UserError) as exc:
         run_scenario(load_scenario("scenario1"), strategy, 1, tmp_path, duration_s=5.0, options=opt)
     assert exc.value.field == field and words in exc.value.expected, str(exc.value)
@@ -184,3 +204,26 @@ def test_rsu_config_of_a_partial_option_set_uses_the_default_command_validity(tm
     assert rsu_config(ctx)["cmd_validity_s"] == 0.3
     full = S.resolve_options(S.load_strategy("optimal_control"), "optimal_control", {"cmd_timeout_s": "0.5"})
     assert rsu_config(replace(ctx, options=full))["cmd_validity_s"] == 0.5
+
+
+def test_merged_rsu_stats_add_counts_keep_maxima_and_take_the_newest_state():
+    """A restarted RSU counts from zero: the run's figures are both processes' together."""
+    from sim_harness.closed_loop import merge_rsu_stats
+
+    first = {"cmd_sent": 100, "uplink": {"received": 500, "pending": 3}, "rejected": {"malformed": 2},
+             "lost_notice_ms_max": 40.0, "compute_ms": {"n": 250, "p50": 1.0, "max": 500.0},
+             "controller": {"groups": 3, "decisions": 4, "search_ms_sum": 40.0, "search_ms_mean": 10.0,
+                            "search_ms_max": 30.0, "leader": "r1"}, "decide_wall_s": {"decide": 2.0}}
+    second = {"cmd_sent": 20, "uplink": {"received": 80, "pending": 0}, "rejected": {"future": 1},
+              "lost_notice_ms_max": None, "compute_ms": {"n": 50, "p50": 2.0, "max": 100.0},
+              "controller": {"groups": 1, "decisions": 1, "search_ms_sum": 60.0, "search_ms_mean": 60.0,
+                             "search_ms_max": 60.0, "leader": "r7"}, "decide_wall_s": {"decide": 0.5}}
+    m = merge_rsu_stats([first, {}, second])  # ({}: a process that wrote nothing)
+    assert m["cmd_sent"] == 120 and m["uplink"] == {"received": 580, "pending": 0}
+    assert m["rejected"] == {"malformed": 2, "future": 1} and m["lost_notice_ms_max"] == 40.0
+    assert m["compute_ms"] == {"n": 300, "p50": 2.0, "max": 500.0}
+    c = m["controller"]
+    assert (c["groups"], c["decisions"], c["search_ms_max"], c["leader"]) == (4, 5, 60.0, "r7")
+    assert c["search_ms_mean"] == pytest.approx(100.0 / 5)
+    assert m["decide_wall_s"] == {"decide": 2.5}
+    assert merge_rsu_stats([first]) == first and merge_rsu_stats([{}, {}]) == {}

@@ -13,6 +13,7 @@ Run as a script (`python tests/test_wire_robustness.py --flood ENDPOINT RESULT N
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import subprocess
@@ -425,6 +426,63 @@ def test_lockstep_agent_holds_a_delayed_command_until_its_sim_time(wire, tmp_pat
         assert agent.poll() is None, log.read_text()[-2000:]
         assert modes == {0: ("autonomous", -1), 1: ("autonomous", -1), 2: ("commanded", 0)}
         assert _finish(agent) == 0, log.read_text()[-2000:]
+
+
+@pytest.mark.timeout(120)
+def test_realtime_rsu_refuses_a_bsm_dated_in_the_future_and_keeps_deciding(wire, tmp_path):
+    """Realtime: the RSU decides each period at its newest BSM's time. A BSM dated 9e6 s (a forgery,
+    a broken clock) once moved that period for good, and the RSU never decided again."""
+    out, log = tmp_path / "rsu", tmp_path / "rsu.log"
+    epoch = time.time()
+    conf = json.dumps({"clock": "realtime", "epoch": epoch, "warm_up_budget_s": 0.0})
+    cars = {"m000001": ("main", -600.0, 30.0), "r000001": ("ramp", -300.0, 15.0)}
+    with _running(["rsu.process", "--connect", wire.endpoint, "--config-json", conf, "--out", str(out),
+                   "--lifeline"], log) as rsu:
+        _alive(rsu, wire, f"{ROOT}/alive/rsu", log)
+        periods = 0
+        t0 = math.ceil((time.time() - epoch) * 10) / 10 + 0.2
+        for k in range(30):  # 3 s of 10 Hz BSMs on the RSU's own clock
+            t = round(t0 + 0.1 * k, 1)
+            time.sleep(max(0.0, epoch + t - time.time()))
+            for vid, (origin, s0, v) in cars.items():
+                wire.put(f"{ROOT}/v2x/bsm/{vid}", pack(bsm_map(vid, k, t, origin=origin, s=s0 + v * k * 0.1, speed=v)))
+            periods += 1
+            if k == 5:
+                poison = bsm_map("m000001", 2**62, 9e6, s=-600.0)
+                wire.put(f"{ROOT}/v2x/bsm/m000001", pack(poison))
+        time.sleep(0.5)
+        assert _finish(rsu) == 0, log.read_text()[-2000:]
+    stats = json.loads((out / "rsu_stats.json").read_text())
+    assert stats["rejected"] == {"future": 1}
+    assert stats["compute_ms"]["n"] >= periods - 3  # one decision per period to the end (old: 6)
+
+
+@pytest.mark.timeout(120)
+def test_realtime_agent_refuses_a_command_dated_in_the_future(wire, tmp_path):
+    """Realtime: a command issued 500 s ahead (age < 0) was fresh for ever, and drove the car."""
+    vid = "m000042"
+    stats_file, log = tmp_path / "agent_stats.jsonl", tmp_path / "agent.log"
+    epoch = time.time()
+    conf = json.dumps({"connect": [wire.endpoint], "clock": "realtime", "epoch": epoch, "stats_file": str(stats_file)})
+    cmd_key, sense_key, act_key = f"{ROOT}/v2x/cmd/{vid}", f"{ROOT}/sim/sense/{vid}", f"{ROOT}/sim/action/{vid}"
+    with _running(["vehicle_agent.process", "--config-json", conf, "--vid", vid, "--lifeline"], log) as agent:
+        _alive(agent, wire, f"{ROOT}/alive/agent/{vid}", log)
+        now = time.time() - epoch
+        wire.put(cmd_key, pack(cmd_map(vid, 2**62, accel=-3.0, t=now + 500.0)))
+        wire.put(sense_key, pack(sense_map(vid, 0, now)))
+        first = wire.wait_reply(act_key, lambda m: m.get("step") == 0)
+        # a genuine command after it is followed (the forgery left no seq behind)
+        now = time.time() - epoch
+        wire.put(cmd_key, pack(cmd_map(vid, 3, accel=0.5, t=now)))
+        wire.put(sense_key, pack(sense_map(vid, 1, now)))
+        second = wire.wait_reply(act_key, lambda m: m.get("step") == 1 and m.get("mode") == "commanded")
+        time.sleep(0.3)
+        assert _finish(agent) == 0, log.read_text()[-2000:]
+    assert first["mode"] == "autonomous" and first["cmd_seq"] == -1
+    assert second["accel"] == 0.5 and second["cmd_seq"] == 3
+    assert not any(m.get("cmd_seq") == 2**62 for k, m in wire.got if k == act_key)
+    st = json.loads(stats_file.read_text().splitlines()[0])
+    assert st["rejected_by_reason"] == {"future": 1}
 
 
 def senses_garbage(worker: str, vid: str, rng: random.Random) -> list[tuple[bytes, str]]:

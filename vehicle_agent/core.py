@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from messages.clock import CLOCK_SKEW_TOL_S
 from messages.impairment import DEADLINE_TOL_S
 from rsu.inflow import IdmParams, idm_accel
 from rsu.params import ACC_MAX, ACC_MIN
@@ -73,12 +74,25 @@ class AgentCore:
             return True
         return False
 
-    def on_command(self, cmd) -> None:
-        """Take a delivered `AccelCommand`; older sequence numbers than the held one are ignored."""
-        if self._cmd is not None and cmd.seq <= self._cmd.seq:
-            return
+    def on_command(self, cmd, now: float) -> str | None:
+        """Take a delivered `AccelCommand` at time `now`; the reason it is refused, or None.
+
+        - "future": issued later than now (beyond CLOCK_SKEW_TOL_S): no clock of this site
+          makes one, and held for ever fresh it would drive the car (a forgery, a broken clock).
+        - "stale_seq": a seq not above the held command's, unless the held one has expired and
+          this one was issued later: so one bogus seq cannot lock the vehicle out of control
+          for longer than a command's validity.
+        """
+        if cmd.issued_at > now + CLOCK_SKEW_TOL_S:
+            return "future"
+        held = self._cmd
+        if held is not None and cmd.seq <= held.seq:
+            expired = now - held.issued_at > min(self.cfg.cmd_timeout_s, held.valid_until - held.issued_at) + DEADLINE_TOL_S
+            if not (expired and cmd.issued_at > held.issued_at):
+                return "stale_seq"
         self._cmd = cmd
         self._released = cmd.mode == "release"
+        return None
 
     def decide(self, sense: Sensing, now: float | None = None) -> Decision:
         """The acceleration to apply now (default: the sensing's time; realtime passes its clock)."""

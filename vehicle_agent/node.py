@@ -167,9 +167,11 @@ class AgentNode:
         sense = self._sense
         if sense is None:
             return None
+        t = now if self.lockstep else self.clock.now()
         for cmd in self.cmds.pop_due(now):
-            self.core.on_command(cmd)
-        d = self.core.decide(sensing_of(sense), None if self.lockstep else self.clock.now())
+            if self.core.on_command(cmd, t) == "future":
+                self.rejects.add("future")
+        d = self.core.decide(sensing_of(sense), None if self.lockstep else t)
         return Action(step=step, vid=self.vid, accel=d.accel, mode=d.mode, cmd_seq=d.cmd_seq, cmd_age_s=d.cmd_age_s)
 
     def _publish_bsm(self, s: Sense) -> None:
