@@ -115,14 +115,13 @@ def zenoh_config(
 
 
 def unbindable(endpoint: str) -> str | None:
-    """Why a router could not listen on a `tcp/HOST:PORT` endpoint here (None: it can, now).
-
-    A probe bind and close, so a bad endpoint fails before a run touches anything; other
-    protocols are left to Zenoh."""
+    """Why a router could not listen on a `tcp/HOST:PORT` (or `tls/...`) endpoint here (None: it
+    can, now). A probe bind and close, so a bad endpoint fails before a run touches anything;
+    other protocols are left to Zenoh. Endpoint metadata (`?...`) and config (`#...`) are ignored."""
     proto, _, addr = endpoint.partition("/")
-    if proto != "tcp":
+    if proto not in ("tcp", "tls"):
         return None
-    host, sep, port = addr.split("#")[0].rpartition(":")
+    host, sep, port = addr.split("#")[0].split("?")[0].rpartition(":")
     host = host.strip("[]")
     if not sep or not port.isdigit() or not 0 <= int(port) <= 65535:
         return "the port must be a number in [0, 65535]"

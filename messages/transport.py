@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 
 M = TypeVar("M")
 
+ARRIVED_KEEP = 1024  # seqs remembered per stream for `wait_for` (a lockstep wait asks for a recent one)
+
 _CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
 
@@ -235,7 +237,10 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         super().__init__(expect, rejects, check_key)
         self.clock = clock
         self.inbox: ImpairedInbox[M] = ImpairedInbox(model, counters)
-        self._seen: dict[str, int] = {}
+        self._seen: dict[str, int] = {}  # stream -> highest seq received
+        # stream -> the last ARRIVED_KEEP seqs received (insertion-ordered): `wait_for` asks for the
+        # seq itself, so one forged huge seq cannot make every later wait return at once
+        self._arrived: dict[str, dict[int, None]] = {}
         self._cond = threading.Condition()
         self._on_push = on_push
         self._sub = session.declare_subscriber(key_expr, self._on_sample)
@@ -259,6 +264,10 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
             with self._cond:
                 if seq > self._seen.get(stream, -1):
                     self._seen[stream] = seq
+                got = self._arrived.setdefault(stream, {})
+                got[seq] = None
+                if len(got) > ARRIVED_KEEP:
+                    del got[next(iter(got))]
                 self._cond.notify_all()
             if held and self._on_push is not None:
                 self._on_push()
@@ -278,12 +287,17 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         with self._cond:
             return self._seen.get(stream, -1)
 
+    def arrived(self, stream: str, seq: int) -> bool:
+        """Whether message `seq` of `stream` has physically arrived (dropped by the model or not)."""
+        with self._cond:
+            return seq in self._arrived.get(stream, ())
+
     def wait_for(self, expect: dict[str, int], timeout: float) -> bool:
         """Block until every stream's seq in `expect` has arrived (dropped or not); False on timeout."""
         end = time.monotonic() + timeout
         with self._cond:
             while True:
-                if all(self._seen.get(s, -1) >= q for s, q in expect.items()):
+                if all(q in self._arrived.get(s, ()) for s, q in expect.items()):
                     return True
                 left = end - time.monotonic()
                 if left <= 0:

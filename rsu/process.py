@@ -25,6 +25,9 @@ import threading
 import time
 from pathlib import Path
 
+if "--lifeline" in sys.argv:  # a child of the harness: a terminal's Ctrl-C is the harness's to handle
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (it stops us in order; set before the slow imports)
+
 import numpy as np
 import zenoh
 
@@ -73,6 +76,14 @@ class RsuCore:
         self._release_until: dict[str, float] = {}  # vid -> sim time its release stops being repeated
         self.compute_s: list[float] = []  # wall s per decide (telemetry: nothing decides on it)
         self._cmd_seq: dict[str, int] = {}
+        # Command seqs count per vehicle from boot x 2^32: an RSU restarted with the next boot number
+        # (the site's boot counter; the harness keeps it) continues above its predecessor's seqs,
+        # which agents and their lockstep waits take as newer. Within one boot they stay dense,
+        # as the downlink's Gilbert-Elliott chain (one transition per seq) wants.
+        boot = conf.get("boot", 0)
+        if not (isinstance(boot, int) and 0 <= boot < 2**20):
+            raise UserError("boot", "an integer in [0, 2^20)", boot)
+        self._seq_base = boot << 32
         self._commanded: set[str] = set()
         self._gone: set[str] = set()
 
@@ -134,9 +145,7 @@ class RsuCore:
         return cmds, out.events
 
     def _command(self, vid: str, accel: float, mode: str, plan: int, t: float) -> AccelCommand:
-        # A command's seq is at least its control step index: a restarted RSU (which remembers no
-        # seq) continues above its predecessor's, so agents take its commands at once.
-        seq = max(self._cmd_seq.get(vid, -1) + 1, round(t / self.dt))
+        seq = self._cmd_seq.get(vid, self._seq_base - 1) + 1
         self._cmd_seq[vid] = seq
         self.stats["cmd_sent"] += 1
         return AccelCommand(vid=vid, accel=accel, issued_at=t, valid_until=t + self.cmd_validity_s, plan_id=plan,
@@ -167,6 +176,7 @@ class RsuNode:
         up_model, _ = link_models(spec, int(conf.get("seed", 0)))
         self.lockstep = conf.get("clock", "lockstep") == "lockstep"
         self.clock = LockstepClock() if self.lockstep else WallClock(conf["epoch"], conf.get("speed", 1.0))
+        self._skew_tol = CLOCK_SKEW_TOL_S * (1.0 if self.lockstep else conf.get("speed", 1.0))  # sim s
         self.out_dir = out_dir
         self.rejects = RejectCounter()
         self.stats = {"missing_bsm": 0, "tokens_gone": 0, "lost_notice_ms": [], "lost_wall": {}}
@@ -228,7 +238,7 @@ class RsuNode:
     # --- the decision -------------------------------------------------------------------------
     def _wait_bsms(self, expect: dict[str, int]) -> None:
         if not self.bsms.wait_for(expect, LOCKSTEP_WAIT_S):
-            self.stats["missing_bsm"] += sum(1 for v, q in expect.items() if self.bsms.received_seq(v) < q)
+            self.stats["missing_bsm"] += sum(1 for v, q in expect.items() if not self.bsms.arrived(v, q))
 
     def decide(self, t: float, live: set[str] | None) -> dict[str, int]:
         """One control period at sim time t; returns {vid: seq} of the commands published."""
@@ -241,7 +251,7 @@ class RsuNode:
         newest = -math.inf
         clock_now = self.clock.now()
         for bsm in self.bsms.pop_due(now):
-            if bsm.sim_time > clock_now + CLOCK_SKEW_TOL_S:  # (lockstep holds such a one until then)
+            if bsm.sim_time > clock_now + self._skew_tol:  # (lockstep holds such a one until then)
                 self.rejects.add("future")
                 continue
             self.core.deliver(bsm)
@@ -268,10 +278,13 @@ class RsuNode:
             self._announce(ev)
         if self.rec is not None:
             self.rec.step(t, events)
+        return {c.vid: c.seq for c in cmds}
+
+    def _periodic_stats(self, t: float) -> None:
+        """After the step's commands and Tick(act) are out: off the control path."""
         if t >= self._stats_due:
             self._stats_due = t + STATS_EVERY_S
             self.write_stats()
-        return {c.vid: c.seq for c in cmds}
 
     def write_stats(self, final: bool = False) -> None:
         """rsu_stats.json as of now, replaced atomically: a killed RSU leaves its figures up to
@@ -315,6 +328,7 @@ class RsuNode:
                 self._pub_act.put(Tick(step=tick.step, sim_time=tick.sim_time, phase="act", expect=sent))
                 self._wall["wait_bsm"] += w1 - w0
                 self._wall["decide"] += time.perf_counter() - w1
+                self._periodic_stats(tick.sim_time)
         else:
             self._run_realtime(stop)
 
@@ -336,6 +350,7 @@ class RsuNode:
             complete = all(table.time(v) >= pending for v in table.vids())
             if complete or time.monotonic() - first_wall >= BATCH_WAIT_S:
                 self._decide(pending, None)
+                self._periodic_stats(pending)
                 period, pending = pending, None
 
     def summary(self, final: bool = True) -> dict:
@@ -529,7 +544,7 @@ def _cli(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     mode = "router" if args.listen or not args.connect else "client"
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    for sig in (signal.SIGTERM,) if args.lifeline else (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     if args.lifeline:
         threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()

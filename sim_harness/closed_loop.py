@@ -62,7 +62,8 @@ RSU_START_TIMEOUT_S = 30.0  # s (wall)
 REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
 AGENT_STATS_FILE = "agent_stats.jsonl"
 MAX_POOL_WORKERS = 64  # -  pooled worker processes (several hosts' worth)
-REALTIME_SILENT_S = 1.0  # s (sim); realtime: an agent whose newest action is older is hung (killed, SUMO drives)
+REALTIME_SILENT_S = 1.0  # s (wall); realtime: an agent that has not answered a Sense this old is hung
+SENSE_WALL_KEEP = 10_000  # steps of Sense send times kept (realtime)
 RSU_STATS_FILE = "rsu_stats.json"  # (rsu.process.STATS_FILE) the first RSU's; a restarted one's:
 RSU_RESTART_STATS = "rsu_stats.restart{n}.json"
 CMD_LOG_WAIT_S = 2.0  # s (wall); lockstep recording: at most this for the step's commands to be seen
@@ -141,19 +142,25 @@ def check_control_options(o: dict) -> None:
         raise UserError(f"--opt {m.group(1)}_{name}", exc.expected, exc.got) from None
 
 
-# merge_rsu_stats: state and distribution figures are the newest RSU's; these are the largest of any
+# merge_rsu_stats: state and distributions (whole, with their own n) are the newest RSU's; the
+# start-up warm-up is the first's (a restart skips it); these are the largest of any
 _RSU_LATEST = {"groups_live", "controlled", "leader", "q_suggested", "cache_entries", "cache_mb", "aoi_p50_ms",
-               "aoi_p99_ms", "warm_up_s", "warm_up_sizes", "p50", "p99", "search_ms_mean", "pending"}
-_RSU_MAX = {"max", "search_ms_max", "lost_notice_ms_max"}
+               "aoi_p99_ms", "compute_ms", "search_ms_mean", "pending"}
+_RSU_FIRST = {"warm_up_s", "warm_up_sizes"}
+_RSU_MAX = {"search_ms_max", "lost_notice_ms_max"}
 
 
 def merge_rsu_stats(parts: list[dict]) -> dict:
     """The figures of the RSU processes of one run (the first, then each restart), as one: counts
-    add up; maxima take the largest; state and percentiles are the newest process's."""
+    add up; maxima take the largest; state and distributions are the newest process's."""
     def merge(a, b, key: str | None):
+        if key in _RSU_LATEST:
+            return b
+        if key in _RSU_FIRST:
+            return a
         if isinstance(a, dict) and isinstance(b, dict):
             return {k: merge(a[k], b[k], k) if k in a and k in b else b.get(k, a.get(k)) for k in {**a, **b}}
-        if a is None or b is None or key in _RSU_LATEST:
+        if a is None or b is None:
             return b if b is not None else a
         if key in _RSU_MAX:
             return max(a, b)
@@ -406,6 +413,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.bsm_sent = 0
         self.counters = defaultdict(int)
         self.kills: list[dict] = []
+        self._sense_wall: dict[int, float] = {}  # realtime: step -> monotonic time its Senses went out
         self._rsu_killed_at: float | None = None
         # lockstep: wall s in each phase (sense: building the Senses -> all Acks in; decide: Tick(decide)
         # -> the RSU's Tick(act) seen; act: -> all Actions in); the rest (applying the actions, SUMO,
@@ -417,12 +425,13 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         (None: the RSU's default); `restart`: 0 for the first RSU, n for its n-th restart."""
         self.inbox.rsu_alive = False
         conf = self.rsu_conf if warm_up_budget_s is None else {**self.rsu_conf, "warm_up_budget_s": warm_up_budget_s}
-        conf = {**conf, "stats_file": RSU_STATS_FILE if restart == 0 else RSU_RESTART_STATS.format(n=restart)}
+        conf = {**conf, "boot": restart,  # the site's boot counter: its command seqs continue above the last's
+                "stats_file": RSU_STATS_FILE if restart == 0 else RSU_RESTART_STATS.format(n=restart)}
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
                "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")
         self.rsu = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._rsu_log, stderr=self._rsu_log,
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"}, process_group=0)  # (as the agents)
+                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
         if not self.inbox.wait(lambda: self.inbox.rsu_alive or self.rsu.poll() is not None, RSU_START_TIMEOUT_S) \
                 or not self.inbox.rsu_alive:
             raise RunFailure(f"the RSU process did not start; see {self.out / 'rsu.log'}")
@@ -634,28 +643,35 @@ class OptimalControlStrategy(AgentDriven, Strategy):
 
     def _realtime(self, world, k: int, t: float, states: dict, driven: list[str]) -> None:
         self._sense(world, k, t, states, driven)
+        self._sense_wall[k] = time.monotonic()
+        self._sense_wall.pop(k - SENSE_WALL_KEEP, None)
         self.clock.sleep_until(t + world.dt)
         if self.clock.now() > t + 2 * world.dt:
             self.counters["realtime_overruns"] += 1
         with self.inbox.cv:
             acts = {v: self.inbox.actions[v] for v in driven if v in self.inbox.actions}
         # A hung agent (alive to Zenoh until its lease ends) must not leave its last action replayed:
-        # one silent for REALTIME_SILENT_S is dead to us, and its vehicle goes back to SUMO.
-        oldest = k - round(REALTIME_SILENT_S / world.dt)
-        for vid in sorted(v for v, a in acts.items() if a.step < oldest):
-            del acts[vid]
-            self.spawner.kill(vid)
-            self._orphan(world, vid, "timeout")
+        # one that has not answered a Sense sent REALTIME_SILENT_S (wall) ago is dead to us, and its
+        # vehicle goes back to SUMO. (Wall time from the Sense: a harness that stalled and is
+        # catching up does not make its agents look silent.)
+        now = time.monotonic()
+        for vid in sorted(acts):
+            sent = self._sense_wall.get(acts[vid].step + 1)
+            if sent is not None and now - sent > REALTIME_SILENT_S:
+                del acts[vid]
+                self.spawner.kill(vid)
+                self._orphan(world, vid, "timeout")
         self._apply(world, acts)
 
     # --- robustness hooks (for tests and demos) ------------------------------------------------
     def _chaos(self, world, t: float) -> None:
         o = self.run.options
         for key, sig in (("kill_agent_at", signal.SIGKILL), ("freeze_agent_at", signal.SIGSTOP)):
-            if 0 <= o[key] <= t and not any(k["signal"] == sig.name for k in self.kills):
+            if 0 <= o[key] <= t and not any(x["signal"] == sig.name for x in self.kills):
+                hit = {x["vid"] for x in self.kills}
                 with self.inbox.cv:
                     commanded = sorted(v for v, a in self.inbox.actions.items()
-                                       if a.mode == "commanded" and v in self.driven)
+                                       if a.mode == "commanded" and v in self.driven and v not in hit)
                 if commanded:
                     vid = commanded[0]
                     pid = self.spawner.kill(vid, sig)

@@ -219,8 +219,8 @@ def run_scenario(
         raise UserError("--out", "a directory that can be created and written", f"{out_dir}: {exc.strerror}") from None
     for name in OUTPUT_FILES:
         (out_dir / name).unlink(missing_ok=True)
-    for old in out_dir.glob("rsu_stats.restart*.json"):  # (closed_loop.RSU_RESTART_STATS)
-        old.unlink()
+    for old in [*out_dir.glob("rsu_stats.restart*.json"), *out_dir.glob("rsu_stats*.json.tmp")]:
+        old.unlink()  # (closed_loop.RSU_RESTART_STATS; a killed RSU's unfinished write)
     run_id = run_id or f"{scenario.name}-{strategy}-seed{seed}-{uuid.uuid4().hex[:8]}"
     ctx = RunContext(scenario, int(seed), out_dir, run_id, strategy, duration, float(step_s), opts, record=record)
     config = {

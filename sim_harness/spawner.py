@@ -72,10 +72,8 @@ class AgentSpawner:
 
     def _popen(self, extra: list[str]) -> subprocess.Popen:
         try:
-            # its own process group: a terminal's Ctrl-C reaches the harness alone, which stops its
-            # children in order (children dying of it first looked like a failed run)
             return subprocess.Popen(self.command(extra), stdin=subprocess.PIPE, stdout=self._log, stderr=self._log,
-                                    env=_child_env(), process_group=0)
+                                    env=_child_env())
         except OSError as exc:  # not found, not executable
             if self._custom:
                 raise UserError("--opt pool_cmd", "a command that can be started", f"{self._base[0]}: {exc.strerror}") from None

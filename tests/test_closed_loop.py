@@ -276,8 +276,10 @@ def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path, placeme
     assert any(t < 25.0 for t in formed) and any(t >= 30.0 for t in formed)
     first = json.loads((tmp_path / "rsu_stats.json").read_text())
     second = json.loads((tmp_path / "rsu_stats.restart1.json").read_text())
-    assert first["controller"]["groups"] == sum(t < 25.0 for t in formed)
-    assert s["control"]["groups"] == first["controller"]["groups"] + second["controller"]["groups"] == len(formed)
+    # (the killed RSU wrote its figures each simulated second: a group of its last second may be missing)
+    assert sum(t < 24.0 for t in formed) <= first["controller"]["groups"] <= sum(t < 25.0 for t in formed)
+    assert s["control"]["groups"] == first["controller"]["groups"] + second["controller"]["groups"]
+    assert second["controller"]["groups"] == sum(t >= 30.0 for t in formed)
     assert s["v2x"]["cmd_sent"] == first["cmd_sent"] + second["cmd_sent"]
 
 

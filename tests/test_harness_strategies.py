@@ -218,12 +218,30 @@ def test_merged_rsu_stats_add_counts_keep_maxima_and_take_the_newest_state():
               "lost_notice_ms_max": None, "compute_ms": {"n": 50, "p50": 2.0, "max": 100.0},
               "controller": {"groups": 1, "decisions": 1, "search_ms_sum": 60.0, "search_ms_mean": 60.0,
                              "search_ms_max": 60.0, "leader": "r7"}, "decide_wall_s": {"decide": 0.5}}
+    first["warm_up_s"], second["warm_up_s"] = 1.6, 0.0  # a restart skips the warm-up
+    second["controller"]["leader"] = None
     m = merge_rsu_stats([first, {}, second])  # ({}: a process that wrote nothing)
     assert m["cmd_sent"] == 120 and m["uplink"] == {"received": 580, "pending": 0}
     assert m["rejected"] == {"malformed": 2, "future": 1} and m["lost_notice_ms_max"] == 40.0
-    assert m["compute_ms"] == {"n": 300, "p50": 2.0, "max": 500.0}
+    assert m["compute_ms"] == {"n": 50, "p50": 2.0, "max": 100.0}  # a distribution: the newest, whole
+    assert m["warm_up_s"] == 1.6
     c = m["controller"]
-    assert (c["groups"], c["decisions"], c["search_ms_max"], c["leader"]) == (4, 5, 60.0, "r7")
+    assert (c["groups"], c["decisions"], c["search_ms_max"], c["leader"]) == (4, 5, 60.0, None)
     assert c["search_ms_mean"] == pytest.approx(100.0 / 5)
     assert m["decide_wall_s"] == {"decide": 2.5}
     assert merge_rsu_stats([first]) == first and merge_rsu_stats([{}, {}]) == {}
+
+
+def test_router_endpoint_probe():
+    from messages.session import unbindable
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert unbindable(f"tcp/127.0.0.1:{port}") is not None
+        assert unbindable(f"tls/127.0.0.1:{port}?prio=1-7") is not None
+    assert unbindable(f"tcp/127.0.0.1:{port}?prio=1-7#iface=lo") is None  # metadata and config ignored
+    assert unbindable("tcp/127.0.0.1:99999") == "the port must be a number in [0, 65535]"
+    assert unbindable("tcp/192.0.2.1:7447") is not None  # not an address of this host
+    assert unbindable("udp/127.0.0.1:7447") is None  # left to Zenoh

@@ -295,6 +295,29 @@ def test_subscriber_handler_errors_are_counted_not_raised():
     assert seen == [0, 1, 2] and sub.handler_errors == 1
 
 
+def test_a_lockstep_wait_is_for_the_seq_itself_not_for_any_higher_one():
+    """One forged command with a huge seq must not make every later wait for a real one return at
+    once (the agent would then act before its command arrived: a step late, nondeterministic)."""
+    from messages.schema import AccelCommand
+    from messages.session import Router, open_session
+    from messages.transport import ImpairedSubscriber, Publisher
+
+    def cmd(seq: int) -> AccelCommand:
+        return AccelCommand(vid="a", accel=0.0, issued_at=1.0, valid_until=1.3, plan_id=1, seq=seq, mode="track")
+
+    with Router() as r, open_session("client", connect=[r.endpoint]) as s:
+        sub = ImpairedSubscriber(s, "ecoramp/x/v2x/cmd/a", None, expect=AccelCommand, clock="sim")
+        pub = Publisher(s, "ecoramp/x/v2x/cmd/a")
+        assert pub.wait_matched()
+        pub.put(cmd(2**62))
+        assert sub.wait_for({"a": 2**62}, 5.0)
+        assert not sub.wait_for({"a": 5}, 0.2) and not sub.arrived("a", 5)
+        pub.put(cmd(5))
+        assert sub.wait_for({"a": 5}, 5.0) and sub.received_seq("a") == 2**62
+        sub.close()
+        pub.close()
+
+
 # ---- the tap CLI against a router in another process ------------------------------------------------
 
 ROUTER_CODE = (

@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 
+from messages.errors import UserError
+
 from rsu.controller import (
     Command,
     ControlConfig,
@@ -224,6 +226,24 @@ def test_rsu_core_times_every_decision_and_counts_those_over_the_period():
     # the period is dt = 0.1 s: 50 ms is on time, 150 and 200 ms are late (percentiles by hand)
     core.compute_s = [0.05, 0.15, 0.2]
     assert core.compute_stats() == {"n": 3, "p50": 150.0, "p99": 199.0, "max": 200.0, "over_period": 2}
+
+
+def test_a_restarted_rsu_numbers_its_commands_above_its_predecessor():
+    """Seqs are dense within one boot (the downlink's Gilbert-Elliott chain steps once per seq) and
+    start at boot x 2^32: the restarted RSU's first command is newer to the agent than any before."""
+    from rsu.process import RsuCore
+    from vehicle_agent.core import AgentConfig, AgentCore
+
+    first, second = RsuCore({}), RsuCore({"boot": 1})
+    old = [first._command("m1", 0.5, "track", 1, 0.1 * k) for k in range(5)]
+    assert [c.seq for c in old] == [0, 1, 2, 3, 4]
+    new = second._command("m1", -0.5, "track", 1, 0.5)
+    assert new.seq == 2**32
+    agent = AgentCore(AgentConfig(vid="m1"))
+    assert agent.on_command(old[-1], 0.4) is None
+    assert agent.on_command(new, 0.5) is None  # at once: the old command has not even expired
+    with pytest.raises(UserError, match="boot"):
+        RsuCore({"boot": -1})
 
 
 def _first_decision(vehicles: dict, ahead_m: float | None) -> tuple[Decision, GroupFormed]:

@@ -74,16 +74,17 @@ class AgentCore:
             return True
         return False
 
-    def on_command(self, cmd, now: float) -> str | None:
+    def on_command(self, cmd, now: float, skew_tol: float = CLOCK_SKEW_TOL_S) -> str | None:
         """Take a delivered `AccelCommand` at time `now`; the reason it is refused, or None.
 
-        - "future": issued later than now (beyond CLOCK_SKEW_TOL_S): no clock of this site
+        - "future": issued later than now + `skew_tol` (sim s: the hosts' clock error x the realtime
+          speed factor): no clock of this site
           makes one, and held for ever fresh it would drive the car (a forgery, a broken clock).
         - "stale_seq": a seq not above the held command's, unless the held one has expired and
           this one was issued later: so one bogus seq cannot lock the vehicle out of control
           for longer than a command's validity.
         """
-        if cmd.issued_at > now + CLOCK_SKEW_TOL_S:
+        if cmd.issued_at > now + skew_tol:
             return "future"
         held = self._cmd
         if held is not None and cmd.seq <= held.seq:

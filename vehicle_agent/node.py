@@ -24,6 +24,7 @@ import time
 import zenoh
 
 from messages import j2735, keys
+from messages.clock import CLOCK_SKEW_TOL_S
 from messages.codec import RejectCounter
 from messages.impairment import LinkCounters, LinkModel
 from messages.schema import Ack, AccelCommand, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
@@ -56,6 +57,7 @@ class AgentNode:
         self.core = AgentCore(cfg)
         self.lockstep = clock_mode == "lockstep"
         self.clock = clock  # realtime: the shared wall-paced sim clock (messages.clock.WallClock)
+        self._skew_tol = CLOCK_SKEW_TOL_S * (clock.speed if clock is not None and not self.lockstep else 1.0)  # sim s
         self.uplink = LinkCounters()  # sent
         self.rejects = RejectCounter()
         self.missing_cmds = 0
@@ -169,7 +171,7 @@ class AgentNode:
             return None
         t = now if self.lockstep else self.clock.now()
         for cmd in self.cmds.pop_due(now):
-            if self.core.on_command(cmd, t) == "future":
+            if self.core.on_command(cmd, t, self._skew_tol) == "future":
                 self.rejects.add("future")
         d = self.core.decide(sensing_of(sense), None if self.lockstep else t)
         return Action(step=step, vid=self.vid, accel=d.accel, mode=d.mode, cmd_seq=d.cmd_seq, cmd_age_s=d.cmd_age_s)

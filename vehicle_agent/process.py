@@ -16,6 +16,9 @@ import sys
 import threading
 from pathlib import Path
 
+if "--lifeline" in sys.argv:  # a child of the harness: a terminal's Ctrl-C is the harness's to handle
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (it stops us in order; set before the slow imports)
+
 from messages import keys
 from messages.clock import WallClock
 from messages.errors import UserError
@@ -91,7 +94,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     downlink: LinkModel | None = None if spec.downlink.ideal else downlink_model
     wall = WallClock(conf["epoch"], conf["speed"]) if conf["clock"] == "realtime" else None
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    for sig in (signal.SIGTERM,) if lifeline else (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     nodes: dict[str, AgentNode] = {}
     lock = threading.Lock()
