@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 
 M = TypeVar("M")
 
-ARRIVED_KEEP = 1024  # seqs remembered per stream for `wait_for` (a lockstep wait asks for a recent one)
+ARRIVED_KEEP = 64  # seqs remembered per stream for `wait_for` (a lockstep wait asks for the newest one)
 
 _CONGESTION = {"block": zenoh.CongestionControl.BLOCK, "drop": zenoh.CongestionControl.DROP}
 
