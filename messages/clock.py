@@ -22,6 +22,7 @@ class LockstepClock:
     """Simulated time, advanced by the lockstep protocol."""
 
     mode = "lockstep"
+    skew_tol_s = CLOCK_SKEW_TOL_S  # sim s (nothing is delivered before its time in lockstep)
 
     def __init__(self, t: float = 0.0):
         self._t = float(t)
@@ -46,6 +47,7 @@ class WallClock:
             raise UserError("speed", "a number > 0", speed)
         self.epoch = float(epoch)
         self.speed = float(speed)
+        self.skew_tol_s = CLOCK_SKEW_TOL_S * self.speed  # sim s: the hosts' clock error at this speed
 
     def now(self) -> float:
         return max(0.0, (time.time() - self.epoch) * self.speed)

@@ -237,7 +237,6 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         super().__init__(expect, rejects, check_key)
         self.clock = clock
         self.inbox: ImpairedInbox[M] = ImpairedInbox(model, counters)
-        self._seen: dict[str, int] = {}  # stream -> highest seq received
         # stream -> the last ARRIVED_KEEP seqs received (insertion-ordered): `wait_for` asks for the
         # seq itself, so one forged huge seq cannot make every later wait return at once
         self._arrived: dict[str, dict[int, None]] = {}
@@ -262,8 +261,6 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
                 sent = now
             held = self.inbox.push(msg, stream, seq, sent, deadline)
             with self._cond:
-                if seq > self._seen.get(stream, -1):
-                    self._seen[stream] = seq
                 got = self._arrived.setdefault(stream, {})
                 got[seq] = None
                 if len(got) > ARRIVED_KEEP:
@@ -283,9 +280,9 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         return self.inbox.pop_due(now)
 
     def received_seq(self, stream: str) -> int:
-        """Highest seq physically received from `stream` (-1 = none)."""
+        """Highest of the last ARRIVED_KEEP seqs physically received from `stream` (-1 = none)."""
         with self._cond:
-            return self._seen.get(stream, -1)
+            return max(self._arrived.get(stream, ()), default=-1)
 
     def arrived(self, stream: str, seq: int) -> bool:
         """Whether message `seq` of `stream` has physically arrived (dropped by the model or not)."""

@@ -32,7 +32,7 @@ import numpy as np
 import zenoh
 
 from messages import keys
-from messages.clock import CLOCK_SKEW_TOL_S, LockstepClock, WallClock
+from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, link_models
@@ -51,9 +51,14 @@ TIME_EPS = 1e-9  # s
 POLL_S = 0.001  # s (wall); realtime: how often the RSU looks for newly delivered BSMs
 BATCH_WAIT_S = 0.02  # s (wall); realtime: longest wait for the rest of a period's BSMs
 WARM_UP_BUDGET_S = 2.5  # s (wall); realtime: gain-cache warm-up at start, inside the harness's start slack
-STATS_FILE = "rsu_stats.json"  # (conf "stats_file": a restarted RSU's own, beside its predecessor's)
+STATS_FILE = "rsu_stats.json"  # the first boot's; a restarted RSU's: stats_file(boot)
 STATS_EVERY_S = 1.0  # s (sim) between rsu_stats writes
 DECISIONS_FILE = "decisions.jsonl"
+
+
+def stats_file(boot: int) -> str:
+    """The rsu_stats file of an RSU boot: a restarted RSU's stands beside its predecessor's."""
+    return STATS_FILE if boot == 0 else f"rsu_stats.restart{boot}.json"
 
 
 class RsuCore:
@@ -83,6 +88,7 @@ class RsuCore:
         boot = conf.get("boot", 0)
         if not (isinstance(boot, int) and 0 <= boot < 2**20):
             raise UserError("boot", "an integer in [0, 2^20)", boot)
+        self.boot = boot
         self._seq_base = boot << 32
         self._commanded: set[str] = set()
         self._gone: set[str] = set()
@@ -176,7 +182,6 @@ class RsuNode:
         up_model, _ = link_models(spec, int(conf.get("seed", 0)))
         self.lockstep = conf.get("clock", "lockstep") == "lockstep"
         self.clock = LockstepClock() if self.lockstep else WallClock(conf["epoch"], conf.get("speed", 1.0))
-        self._skew_tol = CLOCK_SKEW_TOL_S * (1.0 if self.lockstep else conf.get("speed", 1.0))  # sim s
         self.out_dir = out_dir
         self.rejects = RejectCounter()
         self.stats = {"missing_bsm": 0, "tokens_gone": 0, "lost_notice_ms": [], "lost_wall": {}}
@@ -189,7 +194,7 @@ class RsuNode:
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         # line-buffered: a killed RSU leaves every event it decided on (SIGKILL skips close)
         self._decisions = open(out_dir / DECISIONS_FILE, "a", buffering=1) if out_dir else None
-        self._stats_path = out_dir / conf.get("stats_file", STATS_FILE) if out_dir else None
+        self._stats_path = out_dir / stats_file(self.core.boot) if out_dir else None
         self._stats_due = 0.0  # sim s of the next rsu_stats write (every STATS_EVERY_S, and at close)
         self.bsms: ImpairedSubscriber[Bsm] = ImpairedSubscriber(
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
@@ -251,7 +256,7 @@ class RsuNode:
         newest = -math.inf
         clock_now = self.clock.now()
         for bsm in self.bsms.pop_due(now):
-            if bsm.sim_time > clock_now + self._skew_tol:  # (lockstep holds such a one until then)
+            if bsm.sim_time > clock_now + self.clock.skew_tol_s:  # (lockstep holds such a one until then)
                 self.rejects.add("future")
                 continue
             self.core.deliver(bsm)
@@ -502,7 +507,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--listen", action="append", metavar="ENDPOINT", help="host the router here, e.g. tcp/127.0.0.1:PORT")
     g.add_argument("--connect", action="append", metavar="ENDPOINT", help="join an existing router")
     p.add_argument("--site", default=keys.DEFAULT_SITE, help=f"site name (default {keys.DEFAULT_SITE})")
-    p.add_argument("--config", help="JSON or TOML file: control, demand, impairment, clock, seed, cmd_validity_s (s, default 0.3: set it to the agents' --cmd-timeout)")
+    p.add_argument("--config", help="JSON or TOML file: control, demand, impairment, clock, seed, cmd_validity_s (s, default 0.3: set it to the agents' --cmd-timeout), boot (the site's boot counter: 1 after the first restart; command seqs count from boot x 2^32)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode (default lockstep)")
     p.add_argument("--out", help="directory for rsu_stats.json and decisions.jsonl")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (overrides the safe defaults)")

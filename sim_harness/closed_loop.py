@@ -49,6 +49,7 @@ from messages.session import Router, configured_endpoints, unbindable, zenoh_con
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
+from rsu.process import stats_file as rsu_stats_file
 
 from .network import E_MAIN_ACC, through_lane
 from .spawner import PLACEMENTS, AgentSpawner
@@ -64,8 +65,6 @@ AGENT_STATS_FILE = "agent_stats.jsonl"
 MAX_POOL_WORKERS = 64  # -  pooled worker processes (several hosts' worth)
 REALTIME_SILENT_S = 1.0  # s (wall); realtime: an agent that has not answered a Sense this old is hung
 SENSE_WALL_KEEP = 10_000  # steps of Sense send times kept (realtime)
-RSU_STATS_FILE = "rsu_stats.json"  # (rsu.process.STATS_FILE) the first RSU's; a restarted one's:
-RSU_RESTART_STATS = "rsu_stats.restart{n}.json"
 CMD_LOG_WAIT_S = 2.0  # s (wall); lockstep recording: at most this for the step's commands to be seen
 IMPAIR_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "burst_len")
 
@@ -425,8 +424,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         (None: the RSU's default); `restart`: 0 for the first RSU, n for its n-th restart."""
         self.inbox.rsu_alive = False
         conf = self.rsu_conf if warm_up_budget_s is None else {**self.rsu_conf, "warm_up_budget_s": warm_up_budget_s}
-        conf = {**conf, "boot": restart,  # the site's boot counter: its command seqs continue above the last's
-                "stats_file": RSU_STATS_FILE if restart == 0 else RSU_RESTART_STATS.format(n=restart)}
+        conf = {**conf, "boot": restart}  # the site's boot counter: its command seqs continue above the last's
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
                "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")
@@ -694,8 +692,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             return {"run": {"startup_incomplete": True}}
         # a restarted RSU counts from zero: the site's figures are its processes' together
         restarts = self.counters.get("rsu_restarts", 0)
-        rsu = merge_rsu_stats([_read_json(self.out / (RSU_STATS_FILE if n == 0 else RSU_RESTART_STATS.format(n=n)))
-                               for n in range(restarts + 1)])
+        rsu = merge_rsu_stats([_read_json(self.out / rsu_stats_file(n)) for n in range(restarts + 1)])
         agents = _read_jsonl(self.out / AGENT_STATS_FILE)
         down = defaultdict(int)
         for a in agents:

@@ -220,7 +220,7 @@ def run_scenario(
     for name in OUTPUT_FILES:
         (out_dir / name).unlink(missing_ok=True)
     for old in [*out_dir.glob("rsu_stats.restart*.json"), *out_dir.glob("rsu_stats*.json.tmp")]:
-        old.unlink()  # (closed_loop.RSU_RESTART_STATS; a killed RSU's unfinished write)
+        old.unlink()  # (rsu.process.stats_file of a restart; a killed RSU's unfinished write)
     run_id = run_id or f"{scenario.name}-{strategy}-seed{seed}-{uuid.uuid4().hex[:8]}"
     ctx = RunContext(scenario, int(seed), out_dir, run_id, strategy, duration, float(step_s), opts, record=record)
     config = {

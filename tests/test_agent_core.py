@@ -152,3 +152,16 @@ def test_the_agent_process_does_not_load_numpy_or_scipy():
             "print(sorted(m for m in ('numpy', 'scipy', 'libsumo', 'rerun') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_clock_skew_tolerance_is_the_hosts_clock_error_at_the_run_speed():
+    """50 ms of wall-clock error between hosts is 0.5 s of simulated time at speed 10: a realtime
+    agent at that speed refuses a command only beyond that."""
+    from messages.clock import LockstepClock, WallClock
+
+    assert LockstepClock().skew_tol_s == CLOCK_SKEW_TOL_S == 0.05
+    fast = WallClock(epoch=0.0, speed=10.0)
+    assert fast.skew_tol_s == pytest.approx(0.5)
+    core = AgentCore(AgentConfig(vid="r000001"))
+    assert core.on_command(cmd(0, 1.0, t=5.4), 5.0, fast.skew_tol_s) is None
+    assert core.on_command(cmd(1, 1.0, t=5.6), 5.0, fast.skew_tol_s) == "future"

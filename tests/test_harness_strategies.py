@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from messages.errors import UserError
+from messages.session import free_port
 from sim_harness import strategies as S
 from sim_harness.runner import run_scenario
 from sim_harness.scenario import Phase, load_scenario
@@ -154,7 +155,7 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"zenoh_config": "/nonexistent/z.json5"}, "--opt zenoh_config", "Zenoh JSON5 config"),
     # parsed by Zenoh, but no router could listen there: probed before the run directory is touched
     ("optimal_control", {"router_listen": "tcp/127.0.0.1:99999"}, "--opt router_listen", "can listen on"),
-    ("optimal_control", {"router_listen": "tcp/192.0.2.1:7447"}, "--opt router_listen", "can listen on"),
+    ("optimal_control", {"router_listen": "tcp/192.0.2.1:FREE"}, "--opt router_listen", "can listen on"),
     ("optimal_control", {"zenoh_config": "LISTEN_FILE"}, "--opt zenoh_config", "can listen on"),
     # a pooled agent has no process of its own to kill or freeze
     ("optimal_control", {"placement": "pooled", "kill_agent_at": 20}, "--opt kill_agent_at", "placement=process"),
@@ -169,6 +170,8 @@ def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, st
     """A typo aimed at an existing run directory must not clear it: every option check runs in
     resolve_options, before run_scenario deletes the previous run's outputs or starts SUMO."""
     (tmp_path / "summary.json").write_text("{\"previous\": true}")
+    if "FREE" in opt.get("router_listen", ""):  # a free port number (never a fixed one) on an address not ours
+        opt = {**opt, "router_listen": opt["router_listen"].replace("FREE", str(free_port()))}
     if opt.get("zenoh_config") == "LISTEN_FILE":  # a config file whose listen endpoint is taken
         with socket.socket() as taken:
             taken.bind(("127.0.0.1", 0))
@@ -243,5 +246,5 @@ def test_router_endpoint_probe():
         assert unbindable(f"tls/127.0.0.1:{port}?prio=1-7") is not None
     assert unbindable(f"tcp/127.0.0.1:{port}?prio=1-7#iface=lo") is None  # metadata and config ignored
     assert unbindable("tcp/127.0.0.1:99999") == "the port must be a number in [0, 65535]"
-    assert unbindable("tcp/192.0.2.1:7447") is not None  # not an address of this host
-    assert unbindable("udp/127.0.0.1:7447") is None  # left to Zenoh
+    assert unbindable(f"tcp/192.0.2.1:{free_port()}") is not None  # not an address of this host
+    assert unbindable(f"udp/127.0.0.1:{free_port()}") is None  # left to Zenoh

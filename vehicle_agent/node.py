@@ -57,7 +57,7 @@ class AgentNode:
         self.core = AgentCore(cfg)
         self.lockstep = clock_mode == "lockstep"
         self.clock = clock  # realtime: the shared wall-paced sim clock (messages.clock.WallClock)
-        self._skew_tol = CLOCK_SKEW_TOL_S * (clock.speed if clock is not None and not self.lockstep else 1.0)  # sim s
+        self._skew_tol = clock.skew_tol_s if clock is not None and not self.lockstep else CLOCK_SKEW_TOL_S  # sim s
         self.uplink = LinkCounters()  # sent
         self.rejects = RejectCounter()
         self.missing_cmds = 0
