@@ -812,11 +812,22 @@ def worker_main(argv: list[str]) -> int:
     ap.add_argument("--run-dir", required=True)
     args = ap.parse_args(argv)
     d = Path(args.run_dir)
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if our parent ignored SIGINT: it stops us
+    interrupted = threading.Event()
+
+    def on_sigint(signum, frame):  # even if our parent ignored SIGINT: it stops us
+        interrupted.set()
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)
     threading.Thread(target=_lifeline, daemon=True).start()
     try:
         from .runner import run_scenario  # noqa: PLC0415
         from .scenario import scenario_from_dict  # noqa: PLC0415
+
+        # raised inside one of importlib's callbacks, a KeyboardInterrupt is only printed ("Exception
+        # ignored") and the import goes on: the study's stop would be lost and the run would run on
+        if interrupted.is_set():
+            return 130
 
         spec = json.loads((d / "run.json").read_text())
         scenario = scenario_from_dict(spec["scenario"], source=spec.get("scenario_source", ""))
@@ -826,6 +837,8 @@ def worker_main(argv: list[str]) -> int:
             progress=False, config_extra={"study": spec["study"], "study_key": spec["key"],
                                           "scale_phases": bool(spec.get("scale_phases"))},
         )
+    except KeyboardInterrupt:  # stopped before the run began (run_scenario stops cleanly on its own)
+        return 130
     except BaseException as exc:  # noqa: BLE001 -- any failure is this run's, recorded for the study
         (d / "failed.json").write_text(json.dumps({"error": f"{type(exc).__name__}: {exc}".splitlines()[0][:500],
                                                    "traceback": traceback.format_exc()}) + "\n")
