@@ -12,6 +12,7 @@ $(BIN)/ecoramp: pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
+	$(BIN)/python -m rsu._kernels  # compile the LQ kernels into numba's cache once, not in a run
 	touch $@
 
 setup: $(BIN)/ecoramp

@@ -32,7 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
-from scipy.linalg.lapack import dgesv as _gesv
+
+from ._kernels import kernel_array, riccati_backward
 
 __all__ = [
     "FiniteHorizon",
@@ -66,17 +67,6 @@ def _per_step(a: np.ndarray | None, N: int, shape: tuple[int, ...]) -> np.ndarra
     return a
 
 
-def _solve(G: np.ndarray, rhs: np.ndarray, k: int) -> np.ndarray:
-    """G^-1 rhs by LAPACK gesv directly: np.linalg.solve adds ~4 us of checks per call, and the
-    recursion calls it once per step for a small G (k: the step, for the error)."""
-    _, _, sol, info = _gesv(G, rhs)
-    if info > 0:
-        raise np.linalg.LinAlgError(f"finite_horizon: R_k + B'S_k+1 B is singular at k = {k}")
-    if info < 0:
-        raise ValueError(f"finite_horizon: LAPACK gesv rejected argument {-info} at k = {k}")
-    return sol
-
-
 def finite_horizon(
     A: np.ndarray,
     B: np.ndarray,
@@ -88,32 +78,14 @@ def finite_horizon(
     V_N: np.ndarray,
     w: np.ndarray | None = None,
 ) -> FiniteHorizon:
-    """Backward recursion (eq. 5-7) for time-varying Q_k, q_k, R_k, w_k (k < N)."""
+    """Backward recursion (eq. 5-7) for time-varying Q_k, q_k, R_k, w_k (k < N); it runs compiled
+    (rsu/_kernels.py), and the tests check it against a stacked least-squares and a direct QP solve."""
     m, n = B.shape
-    Qs = _per_step(Q, N, (m, m))
-    qs = _per_step(q, N, (m,))
-    Rs = _per_step(R, N, (n, n))
-    ws = _per_step(w, N, (m,))
-    K = np.empty((N, n, m))
-    ff = np.empty((N, n))
-    S = np.array(S_N, dtype=float)
-    V = np.array(V_N, dtype=float)
-    Bt, At = B.T, A.T
-    affine = w is not None
-    rhs = np.empty((n, m + 1))  # [B'SA | B'(V - S w)]: one solve gives K_k and ff_k
-    for k in range(N - 1, -1, -1):
-        SB = S @ B
-        G = Rs[k] + Bt @ SB
-        Vw = V - S @ ws[k] if affine else V
-        rhs[:, :m] = SB.T @ A
-        rhs[:, m] = Bt @ Vw
-        sol = _solve(G, rhs, k)
-        K[k] = sol[:, :m]
-        ff[k] = sol[:, m]
-        Acl = A - B @ K[k]
-        S = Qs[k] + At @ S @ Acl
-        S = 0.5 * (S + S.T)
-        V = qs[k] + Acl.T @ Vw
+    Qs, qs = _per_step(Q, N, (m, m)), _per_step(q, N, (m,))
+    Rs, ws = _per_step(R, N, (n, n)), _per_step(w, N, (m,))
+    K, ff, S, V, k_bad = riccati_backward(*map(kernel_array, (A, B, Rs, Qs, qs, S_N, V_N, ws)), w is not None)
+    if k_bad >= 0:
+        raise np.linalg.LinAlgError(f"finite_horizon: R_k + B'S_k+1 B is singular at k = {k_bad}")
     return FiniteHorizon(K=K, ff=ff, S0=S, V0=V)
 
 

@@ -39,6 +39,7 @@ from messages.impairment import ImpairmentSpec, link_models
 from messages.schema import CANDIDATES_MAX, AccelCommand, Bsm, CandidateScore, GroupAnnounce, PlanAnnounce, Tick
 from messages.session import open_session
 from messages.transport import ImpairedSubscriber, Publisher, PublisherPool, Subscriber
+from rsu import _kernels as kernels
 from rsu.belief import VehicleTable
 from rsu.controller import ControlConfig, Decision, GroupFormed, LeaderChanged, RampController, VehicleDropped
 
@@ -216,6 +217,7 @@ class RsuNode:
             n = self.core.ctrl.warm_up(stop=lambda: time.perf_counter() - w0 > budget)
             self.stats["warm_up_s"] = round(time.perf_counter() - w0, 3)
             self.stats["warm_up_sizes"] = n
+        kernels.warm_up()  # loaded from numba's disk cache (compiled there by make setup); ~4 s if cold
         self._token = session.liveliness().declare_token(keys.alive_rsu(site))
         self._up_model = None if spec.uplink.ideal else up_model
         self.rec = RsuRecording(conf["record"], self.core, self._up_model) if conf.get("record") else None

@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import params
+from ._kernels import clipped_closed_loop, kernel_array
 from .lqt import finite_horizon, steady_feedforward, steady_state
 from .merge_order import SearchConfig, gap_reference, pattern_weights
 from .string_model import full_model, reduced_model
@@ -317,21 +318,10 @@ class GroupTracker:
         n = len(self.members)
         fm = full_model(n, sc.dt)
         Kx, c0, dc = self._nominal_law(lead, pred)
-        X = np.empty((steps + 1, 2 * n))
-        U = np.empty((steps, n))
-        X[0] = x0
-        lo_floor = sc.acc_min
-        for k in range(steps):
-            x = X[k]
-            j = j0 + k
-            if plan is not None and j < plan.K.shape[0]:
-                u = plan.ff[j] - plan.K[j] @ x
-            else:
-                u = c0 - k * dc - Kx @ x
-            lo = np.maximum(lo_floor, -x[n:] / sc.dt)
-            u = np.minimum(np.maximum(u, lo), sc.acc_max)
-            U[k] = u
-            X[k + 1] = fm.A @ x + fm.B @ u
+        pK, pff = (plan.K, plan.ff) if plan is not None else (np.empty((0, n, 2 * n)), np.empty((0, n)))
+        c = kernel_array
+        X, U = clipped_closed_loop(c(fm.A), c(fm.B), c(x0), steps, c(pK), c(pff), j0, c(Kx), c(c0), c(dc),
+                                   sc.acc_min, sc.acc_max, sc.dt)
         return X[:, :n], X[:, n:], U
 
     def _pred_positions(self, pred: Pred | None, steps: int) -> np.ndarray | None:

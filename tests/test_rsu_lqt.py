@@ -146,3 +146,83 @@ def test_a_singular_step_raises_linalg_error():
     fm = full_model(2, 0.1)
     with pytest.raises(np.linalg.LinAlgError, match="singular"):
         finite_horizon(fm.A, fm.B, np.zeros((2, 2)), 5, np.zeros((4, 4)), None, np.zeros((4, 4)), np.zeros(4))
+
+
+def _direct_qp(A, B, Qs, qs, Rs, S_N, V_N, x0, w=None):
+    """Oracle for time-varying weights: the inputs that minimise the stacked quadratic cost
+    sum_k 1/2 x'Q_k x - q_k'x + 1/2 u'R_k u + 1/2 x_N'S_N x_N - V_N'x_N, by one linear solve."""
+    m, n = B.shape
+    N = len(Rs)
+    w = np.zeros(m) if w is None else w
+    Phi = np.zeros(((N + 1) * m, N * n))
+    psi = np.zeros((N + 1) * m)
+    x = x0.copy()
+    psi[:m] = x
+    for k in range(N):
+        x = A @ x + w
+        psi[(k + 1) * m:(k + 2) * m] = x
+        for j in range(k + 1):
+            Phi[(k + 1) * m:(k + 2) * m, j * n:(j + 1) * n] = np.linalg.matrix_power(A, k - j) @ B
+    Qbar = sla.block_diag(*Qs, S_N)
+    qbar = np.concatenate([*qs, V_N])
+    H = Phi.T @ Qbar @ Phi + sla.block_diag(*Rs)
+    g = Phi.T @ (Qbar @ psi - qbar)
+    U = np.linalg.solve(H, -g).reshape(N, n)
+    return U
+
+
+@pytest.mark.parametrize("m,n,N,seed", [(3, 1, 6, 0), (5, 2, 10, 1), (8, 3, 15, 2)])
+def test_finite_horizon_with_dense_model_and_time_varying_weights_matches_a_direct_solve(m, n, N, seed):
+    """A dense A, B (no string-model zeros; a few exact zeros put in) and per-step Q_k, q_k, R_k, w."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(0, 0.4, (m, m)) + np.eye(m)
+    B = rng.normal(0, 1.0, (m, n))
+    A[rng.random((m, m)) < 0.2] = 0.0
+    B[0, 0] = 0.0
+    Qs = [(lambda F: F @ F.T)(rng.normal(size=(m, m))) + 0.1 * np.eye(m) for _ in range(N)]
+    Rs = [np.diag(rng.uniform(0.2, 2.0, n)) for _ in range(N)]
+    qs = [rng.normal(size=m) for _ in range(N)]
+    S_N, V_N = np.eye(m) * 2.0, rng.normal(size=m)
+    w = rng.normal(0, 0.1, m)
+    x0 = rng.normal(size=m)
+    sol = finite_horizon(A, B, np.array(Rs), N, np.array(Qs), np.array(qs), S_N, V_N, w)
+    X, U = simulate(A, B, sol.K, sol.ff, x0, w)
+    Uo = _direct_qp(A, B, Qs, qs, Rs, S_N, V_N, x0, w)
+    assert np.allclose(U, Uo, rtol=1e-7, atol=1e-8 * np.abs(Uo).max())
+
+
+def _closed_loop_oracle(A, B, x0, steps, planK, planff, j0, Kx, c0, dc, acc_min, acc_max, dt):
+    """The clipped closed loop written plainly in numpy (the law of receding._predict)."""
+    n = len(c0)
+    X, U = [np.array(x0, float)], []
+    for k in range(steps):
+        x = X[-1]
+        j = j0 + k
+        u = planff[j] - planK[j] @ x if j < len(planK) else c0 - k * dc - Kx @ x
+        u = np.minimum(np.maximum(u, np.maximum(acc_min, -x[n:] / dt)), acc_max)
+        U.append(u)
+        X.append(A @ x + B @ u)
+    return np.array(X), np.array(U)
+
+
+@pytest.mark.parametrize("with_plan", [False, True])
+def test_the_compiled_closed_loop_matches_the_plain_numpy_law(with_plan):
+    """Both bounds and the no-reversing floor are hit (strong gains, a slow vehicle), the plan runs
+    out inside the horizon, and the nominal law takes over with its time-varying offset."""
+    from rsu._kernels import clipped_closed_loop
+
+    rng = np.random.default_rng(3)
+    n, dt, steps = 3, 0.1, 60
+    fm = full_model(n, dt)
+    Kx = rng.normal(0, 0.8, (n, 2 * n))
+    c0, dc = rng.normal(0, 3.0, n), rng.normal(0, 0.05, n)
+    W = 25 if with_plan else 0
+    planK = rng.normal(0, 0.8, (W, n, 2 * n))
+    planff = rng.normal(0, 3.0, (W, n))
+    x0 = np.concatenate([[0.0, -30.0, -60.0], [0.4, 20.0, 31.0]])
+    X, U = clipped_closed_loop(np.array(fm.A), np.array(fm.B), x0, steps, planK, planff, 4 if with_plan else 0,
+                               Kx, c0, dc, -3.0, 2.0, dt)
+    Xo, Uo = _closed_loop_oracle(fm.A, fm.B, x0, steps, planK, planff, 4 if with_plan else 0, Kx, c0, dc, -3.0, 2.0, dt)
+    assert np.allclose(U, Uo, rtol=1e-12, atol=1e-12) and np.allclose(X, Xo, rtol=1e-12, atol=1e-9)
+    assert (U == 2.0).any() and (U == -3.0).any()  # both bounds were active
+    assert ((U > -3.0) & (U < 0.0) & np.isclose(U, -Xo[:-1, n:] / dt)).any()  # the no-reversing floor too
