@@ -180,32 +180,34 @@ def find_violations(
     pred_s: np.ndarray | None,
     cfg: TrackerConfig,
 ) -> list[Violation]:
-    """Gap_min violations of a predicted trajectory S (K+1, n) in merge order.
+    """Gap_min violations of a predicted trajectory S (K+1, n) in merge order, pair by pair (in
+    _pairs order), each pair's steps ascending.
 
     A pair violated at k = 0 only has to not get worse (it is reported separately).
     """
+    pairs = [(a, b, kind) for a, b, kind in _pairs(members, pred) if a != -1 or pred_s is not None]
+    if not pairs:
+        return []
+    n = S.shape[1]
+    a_col = np.array([n if a == -1 else a for a, _, _ in pairs])  # column n: the predecessor
+    b_col = np.array([b for _, b, _ in pairs])
+    SA = (np.column_stack([S, pred_s]) if pred_s is not None else S)[:, a_col]
+    SB = S[:, b_col]
+    length = np.array([m.length for m in members] + [pred.length if pred is not None else 0.0])
+    gap = SA - SB - length[a_col]
+    gmin = cfg.search.gap_headway * np.array([members[b].v0 for b in b_col])
+    same = np.array([kind == "same_lane" for _, _, kind in pairs])
+    ramp_leads = np.array([(pred.origin if a == -1 else members[a].origin) == "ramp" for a, _, _ in pairs])
+    active = same | (np.where(ramp_leads, SA, SB) >= cfg.cross_enforce_s)
+    need = np.tile(gmin, (gap.shape[0], 1))
+    now = active[0] & (gap[0] < gmin)
+    need[:, now] = np.minimum(gmin, gap[0])[now]
+    p_bad, k_bad = np.nonzero((active[1:] & (gap[1:] < need[1:] - cfg.gap_tol_m)).T)
     out = []
-    h = cfg.search.gap_headway
-    for a, b, kind in _pairs(members, pred):
-        if a == -1:
-            if pred_s is None:
-                continue
-            sa, la, vid_a = pred_s, pred.length, pred.vid
-        else:
-            sa, la, vid_a = S[:, a], members[a].length, members[a].vid
-        sb = S[:, b]
-        gap = sa - sb - la
-        gmin = h * members[b].v0
-        need = np.full(gap.shape, gmin)
-        if kind != "same_lane":
-            active = _ramp_side(sa, sb, members, pred, a, b) >= cfg.cross_enforce_s
-        else:
-            active = np.ones(gap.shape, dtype=bool)
-        if active[0] and gap[0] < gmin:
-            need[:] = min(gmin, gap[0])
-        bad = np.flatnonzero(active[1:] & (gap[1:] < need[1:] - cfg.gap_tol_m)) + 1
-        for k in bad:
-            out.append(Violation(vid_a, members[b].vid, kind, int(k), float(gap[k]), float(gmin)))
+    for p, k in zip(p_bad.tolist(), (k_bad + 1).tolist()):
+        a, b, kind = pairs[p]
+        out.append(Violation(pred.vid if a == -1 else members[a].vid, members[b].vid, kind, k, float(gap[k, p]),
+                             float(gmin[p])))
     return out
 
 
@@ -471,7 +473,7 @@ class GroupTracker:
         Qs = np.broadcast_to(Qx, (W, 2 * n, 2 * n)).copy()
         qs = qx.copy()
         Rs = np.broadcast_to(g.R, (W, n, n)).copy()
-        band: dict[tuple[str, str, int], float] = {}  # weight already on each (pair, step)
+        band: dict[tuple[str, str], np.ndarray] = {}  # weight already on each step, per pair
         index = {m.vid: i for i, m in enumerate(self.members)}
         rho: dict[tuple[str, str], float] = {}  # penalty weight per pair, escalated x10
         pad = max(1, int(round(0.5 / sc.dt)))  # penalise 0.5 s around a violation: no whack-a-mole
@@ -495,18 +497,19 @@ class GroupTracker:
                     c[index[lead_vid]] = 1.0
                 cc = np.outer(c, c)
                 target = vs[0].gap_min_m + cfg.penalty_target_m
-                ks = sorted({k for vv in vs for k in range(vv.k - pad, vv.k + pad + 1) if 1 <= k < W})
-                for k in ks:
-                    if lead_vid in index:
-                        e = -self.members[index[lead_vid]].length
-                    else:
-                        e = pred.s - pred.length + pred.v * sc.dt * k
-                    # stage cost rho/2 (c'x_k + e - target)^2; the weight grows by w_new - (what
-                    # this step already carries), so every step of the band ends at w_new
-                    had = band.get((lead_vid, foll_vid, k), 0.0)
-                    Qs[k] += (w_new - had) * cc
-                    qs[k] += (w_new - had) * c * (target - e)
-                    band[(lead_vid, foll_vid, k)] = w_new
+                ks = np.unique(np.concatenate([np.arange(vv.k - pad, vv.k + pad + 1) for vv in vs]))
+                ks = ks[(ks >= 1) & (ks < W)]
+                if lead_vid in index:
+                    e = np.full(ks.size, -self.members[index[lead_vid]].length)
+                else:
+                    e = pred.s - pred.length + pred.v * sc.dt * ks
+                # stage cost rho/2 (c'x_k + e - target)^2; the weight grows by w_new - (what each
+                # step already carries), so every step of the band ends at w_new
+                had = band.setdefault((lead_vid, foll_vid), np.zeros(W))
+                dw = w_new - had[ks]
+                Qs[ks] += dw[:, None, None] * cc
+                qs[ks] += (dw[:, None] * c) * (target - e)[:, None]
+                had[ks] = w_new
             sol = finite_horizon(fm.A, fm.B, Rs, W, Qs, qs, S_N, V_N)
             plan = _Plan(t0=t, K=sol.K, ff=sol.ff)
             S2, V2, U2 = self._predict(x0, lead, pl, steps, plan, 0)
