@@ -12,10 +12,14 @@ $(BIN)/ecoramp: pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
 	$(BIN)/rerun analytics disable >/dev/null 2>&1 || true
-	$(BIN)/python -m rsu._kernels  # compile the LQ kernels into numba's cache once, not in a run
 	touch $@
 
-setup: $(BIN)/ecoramp
+# the trackers' compiled loops go into numba's cache at set-up (and after an edit), not inside a run
+$(VENV)/.kernels: rsu/_kernels.py $(BIN)/ecoramp
+	$(BIN)/python -m rsu._kernels
+	touch $@
+
+setup: $(BIN)/ecoramp $(VENV)/.kernels
 
 demo: setup
 	$(BIN)/ecoramp run --scenario scenario1 --strategy optimal_control --duration $(DEMO_S) --out $(DEMO)/optimal_control

@@ -5,25 +5,87 @@ Both are step-by-step recursions over small matrices (2n <= ~20), where numpy sp
 per-call overhead, not arithmetic: the RSU runs ~150 000 recursion steps per 300 s of Scenario 1.
 The callers (lqt.finite_horizon, receding.GroupTracker._predict) state the laws; these functions
 only run them, with plain loops: at these sizes they beat BLAS calls, and they compile in ~4 s
-(the same code through numba's LAPACK/BLAS bindings took ~9 s). Compiled once per machine into
-numba's disk cache: `python -m rsu._kernels` does it ahead (make setup), and the RSU loads them
+(the same code through numba's LAPACK/BLAS bindings took ~9 s).
+
+numba is imported, and the loops compiled or loaded from its disk cache, on first use (`warm_up`),
+so that the processes that never run a tracker (agents, pool workers, the CLI's other commands) do
+not pay its ~0.4 s and ~90 MB. The cache is kept beside this file (per checkout; numba recompiles
+when the file changes); `python -m rsu._kernels` fills it ahead (make setup), and the RSU warms up
 before it goes live, so no control step pays a compile.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from . import params
+
+_KERNELS = ("_lu_solve", "_col_nonzeros", "_riccati", "_closed_loop")  # helpers first: see _load
+_loaded = False
 
 
-def kernel_array(a) -> np.ndarray:
-    """A C-contiguous, writable float64 array: the one argument type the kernels are compiled for
+def _load() -> None:
+    """Replace each loop by its compiled version, in dependency order: numba resolves a kernel's
+    calls to the helpers through the module globals when it compiles it."""
+    global _loaded
+    from numba import njit  # noqa: PLC0415 - deferred on purpose (module docstring)
+
+    g = globals()
+    for name in _KERNELS:
+        try:
+            g[name] = njit(cache=True)(g[name])
+        except RuntimeError:  # no writable cache location (numba: "no locator available"): compile per process
+            g[name] = njit(g[name])
+    _loaded = True
+    _exercise()
+
+
+def _array(a) -> np.ndarray:
+    """A C-contiguous, writable float64 array: the one argument type the loops are compiled for
     (a read-only or broadcast array would make numba compile them again, ~1 s each)."""
     a = np.ascontiguousarray(a, dtype=float)
     return a if a.flags.writeable else a.copy()
 
 
-@njit(cache=True)
+def _shape(name: str, a: np.ndarray, shape: tuple[int, ...]) -> None:
+    if a.shape != shape:  # the loops do not check bounds
+        raise ValueError(f"{name}: expected shape {shape}, got {a.shape}")
+
+
+def riccati_backward(A, B, Rs, Qs, qs, S_N, V_N, ws, affine: bool):
+    """The backward recursion of lqt.finite_horizon (eq. 5-7), for per-step Rs (N, n, n), Qs (N, m, m),
+    qs (N, m), ws (N, m). Returns (K, ff, S_0, V_0, k_singular): k_singular >= 0 is the step whose
+    R_k + B'S_{k+1}B is singular (-1: none)."""
+    A, B, Rs, Qs, qs, S_N, V_N, ws = map(_array, (A, B, Rs, Qs, qs, S_N, V_N, ws))
+    m, n = B.shape
+    N = Rs.shape[0]
+    for name, a, shape in (("A", A, (m, m)), ("R", Rs, (N, n, n)), ("Q", Qs, (N, m, m)), ("q", qs, (N, m)),
+                           ("S_N", S_N, (m, m)), ("V_N", V_N, (m,)), ("w", ws, (N, m))):
+        _shape(name, a, shape)
+    if not _loaded:
+        _load()
+    return _riccati(A, B, Rs, Qs, qs, S_N, V_N, ws, bool(affine))
+
+
+def clipped_closed_loop(A, B, x0, steps: int, planK, planff, j0: int, Kx, c0, dc, acc_min: float,
+                        acc_max: float, dt: float):
+    """The prediction of receding.GroupTracker._predict: x = (s, v) of n vehicles, x+ = A x + B u with
+    u = ff_j - K_j x for the plan steps j = j0.. (planK (W, n, 2n), planff (W, n)), then the nominal
+    law u = c0 - k dc - Kx x; u clipped to [max(acc_min, -v/dt), acc_max]. Returns X (steps+1, 2n)
+    and U (steps, n)."""
+    A, B, x0, planK, planff, Kx, c0, dc = map(_array, (A, B, x0, planK, planff, Kx, c0, dc))
+    n = c0.shape[0]
+    W = planK.shape[0]
+    for name, a, shape in (("A", A, (2 * n, 2 * n)), ("B", B, (2 * n, n)), ("x0", x0, (2 * n,)),
+                           ("plan K", planK, (W, n, 2 * n)), ("plan ff", planff, (W, n)), ("Kx", Kx, (n, 2 * n)),
+                           ("dc", dc, (n,))):
+        _shape(name, a, shape)
+    if not _loaded:
+        _load()
+    return _closed_loop(A, B, x0, int(steps), planK, planff, int(j0), Kx, c0, dc, float(acc_min),
+                        float(acc_max), float(dt))
+
+
 def _lu_solve(G, rhs, out):
     """out = G^-1 rhs by Gaussian elimination with partial pivoting (G, rhs overwritten).
     Returns False when a pivot is exactly zero (G singular), as LAPACK's gesv reports."""
@@ -57,7 +119,6 @@ def _lu_solve(G, rhs, out):
     return True
 
 
-@njit(cache=True)
 def _col_nonzeros(M):
     """(rows, count): rows[j, :count[j]] are the rows where column j of M is non-zero."""
     r, c = M.shape
@@ -71,12 +132,8 @@ def _col_nonzeros(M):
     return rows, count
 
 
-@njit(cache=True)
-def riccati_backward(A, B, Rs, Qs, qs, S_N, V_N, ws, affine):
-    """Backward recursion of lqt.finite_horizon (eq. 5-7). Returns (K, ff, S_0, V_0, k_singular);
-    k_singular >= 0 is the step whose R_k + B'S_{k+1}B is singular (-1: none).
-
-    Products with A and B skip their zero entries (the string models' A and B have two non-zeros
+def _riccati(A, B, Rs, Qs, qs, S_N, V_N, ws, affine):
+    """Products with A and B skip their zero entries (the string models' A and B have two non-zeros
     per column), so a step costs ~m^2 n instead of ~m^3: S Acl is formed as S A - (S B) K."""
     N = Rs.shape[0]
     m, n = B.shape
@@ -165,11 +222,8 @@ def riccati_backward(A, B, Rs, Qs, qs, S_N, V_N, ws, affine):
     return K, ff, S, V, -1
 
 
-@njit(cache=True)
-def clipped_closed_loop(A, B, x0, steps, planK, planff, j0, Kx, c0, dc, acc_min, acc_max, dt):
-    """Forward pass of receding.GroupTracker._predict: plan steps j0.. first (u = ff_j - K_j x),
-    then the nominal law u = c0 - k dc - Kx x; u clipped to [max(acc_min, -v/dt), acc_max].
-    x = (s, v) for n = len(c0) vehicles. Returns X (steps+1, 2n) and U (steps, n)."""
+def _closed_loop(A, B, x0, steps, planK, planff, j0, Kx, c0, dc, acc_min, acc_max, dt):
+    """The loop of clipped_closed_loop."""
     n = c0.shape[0]
     m = 2 * n
     X = np.empty((steps + 1, m))
@@ -204,13 +258,19 @@ def clipped_closed_loop(A, B, x0, steps, planK, planff, j0, Kx, c0, dc, acc_min,
 
 
 def warm_up() -> None:
-    """Compile (or load from the disk cache) both kernels, for the argument types lqt and receding
-    pass them (C-contiguous, writable float64 arrays)."""
+    """Import numba and compile the loops, or load them from its disk cache (once per process)."""
+    if not _loaded:
+        _load()
+
+
+def _exercise() -> None:
+    """One call of each loop with the argument types the wrappers pass: this is what compiles them."""
     m, n = 4, 2
     A, B = np.eye(m), np.ones((m, n))
-    K, ff, _, _, _ = riccati_backward(A, B, np.ones((3, n, n)), np.ones((3, m, m)), np.ones((3, m)), np.eye(m),
-                                      np.zeros(m), np.zeros((3, m)), False)
-    clipped_closed_loop(A, B, np.zeros(m), 4, K, ff, 0, K[0].copy(), np.zeros(n), np.zeros(n), -3.0, 2.0, 0.1)
+    K, ff, _, _, _ = _riccati(A, B, np.ones((3, n, n)), np.ones((3, m, m)), np.ones((3, m)), np.eye(m),
+                              np.zeros(m), np.zeros((3, m)), False)
+    _closed_loop(A, B, np.zeros(m), 4, K, ff, 0, K[0].copy(), np.zeros(n), np.zeros(n), params.ACC_MIN,
+                 params.ACC_MAX, params.DT)
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 
-from ._kernels import kernel_array, riccati_backward
+from ._kernels import riccati_backward
 
 __all__ = [
     "FiniteHorizon",
@@ -83,7 +83,7 @@ def finite_horizon(
     m, n = B.shape
     Qs, qs = _per_step(Q, N, (m, m)), _per_step(q, N, (m,))
     Rs, ws = _per_step(R, N, (n, n)), _per_step(w, N, (m,))
-    K, ff, S, V, k_bad = riccati_backward(*map(kernel_array, (A, B, Rs, Qs, qs, S_N, V_N, ws)), w is not None)
+    K, ff, S, V, k_bad = riccati_backward(A, B, Rs, Qs, qs, S_N, V_N, ws, w is not None)
     if k_bad >= 0:
         raise np.linalg.LinAlgError(f"finite_horizon: R_k + B'S_k+1 B is singular at k = {k_bad}")
     return FiniteHorizon(K=K, ff=ff, S0=S, V0=V)

@@ -93,6 +93,9 @@ class RsuCore:
         self._seq_base = boot << 32
         self._commanded: set[str] = set()
         self._gone: set[str] = set()
+        t0 = time.perf_counter()
+        kernels.warm_up()  # the trackers' compiled loops, before the first decision is timed
+        self.stats["kernels_load_s"] = round(time.perf_counter() - t0, 3)  # ~0.4 s from numba's cache
 
     def deliver(self, bsm: Bsm) -> None:
         if bsm.vid not in self._gone:
@@ -212,12 +215,11 @@ class RsuNode:
         if self.lockstep:
             self._subs.append(Subscriber(session, keys.tick(site, "decide"), self._on_tick, expect=Tick, rejects=self.rejects))
         else:  # realtime: fill the gain cache before going live, within the harness's start slack
-            w0 = time.perf_counter()
+            w0 = time.perf_counter() - self.core.stats["kernels_load_s"]  # (loading the kernels counts too)
             budget = conf.get("warm_up_budget_s", WARM_UP_BUDGET_S)
             n = self.core.ctrl.warm_up(stop=lambda: time.perf_counter() - w0 > budget)
             self.stats["warm_up_s"] = round(time.perf_counter() - w0, 3)
             self.stats["warm_up_sizes"] = n
-        kernels.warm_up()  # loaded from numba's disk cache (compiled there by make setup); ~4 s if cold
         self._token = session.liveliness().declare_token(keys.alive_rsu(site))
         self._up_model = None if spec.uplink.ideal else up_model
         self.rec = RsuRecording(conf["record"], self.core, self._up_model) if conf.get("record") else None
@@ -378,7 +380,8 @@ class RsuNode:
             "aoi_p99_ms": _ms(_quantile(ages, 0.99)),
             "decide_wall_s": {k: round(v, 3) for k, v in self._wall.items()} if self.lockstep else None,
             "compute_ms": self.core.compute_stats(),
-            "warm_up_s": self.stats.get("warm_up_s"),  # realtime: gain cache filled before going live
+            "warm_up_s": self.stats.get("warm_up_s"),  # realtime: kernels and gain cache, before going live
+            "kernels_load_s": self.core.stats["kernels_load_s"],
             "warm_up_sizes": self.stats.get("warm_up_sizes"),
         }
 

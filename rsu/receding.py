@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import params
-from ._kernels import clipped_closed_loop, kernel_array
+from ._kernels import clipped_closed_loop
 from .lqt import finite_horizon, steady_feedforward, steady_state
 from .merge_order import SearchConfig, gap_reference, pattern_weights
 from .string_model import full_model, reduced_model
@@ -315,15 +315,14 @@ class GroupTracker:
     def _predict(
         self, x0: np.ndarray, lead: bool, pred: Pred | None, steps: int, plan: _Plan | None, j0: int
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Closed loop from x0: plan steps j0.. first, then the nominal law. Returns S, V, U."""
+        """Closed loop from x0: plan steps j0.. first (u = ff_j - K_j x), then the nominal law
+        (u = c0 - k dc - Kx x); u clipped to [max(Acc_min, -v/dt), Acc_max] (no reversing). Returns S, V, U."""
         sc = self.cfg.search
         n = len(self.members)
         fm = full_model(n, sc.dt)
         Kx, c0, dc = self._nominal_law(lead, pred)
         pK, pff = (plan.K, plan.ff) if plan is not None else (np.empty((0, n, 2 * n)), np.empty((0, n)))
-        c = kernel_array
-        X, U = clipped_closed_loop(c(fm.A), c(fm.B), c(x0), steps, c(pK), c(pff), j0, c(Kx), c(c0), c(dc),
-                                   sc.acc_min, sc.acc_max, sc.dt)
+        X, U = clipped_closed_loop(fm.A, fm.B, x0, steps, pK, pff, j0, Kx, c0, dc, sc.acc_min, sc.acc_max, sc.dt)
         return X[:, :n], X[:, n:], U
 
     def _pred_positions(self, pred: Pred | None, steps: int) -> np.ndarray | None:

@@ -617,7 +617,6 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 ib.rsu_answered, ib.deciding = False, k
             expect = {v: self.bsm_seq[v] for v in driven if self.bsm_seq.get(v, -1) >= 0}
             self._pub_tick["decide"].put(Tick(step=k, sim_time=t, phase="decide", expect=expect))
-            world.run_deferred()  # the last step's trajectory rows and metrics, while the RSU decides
             answered = ib.wait(lambda: ib.rsu_answered or not ib.rsu_alive, PHASE_TIMEOUT_S) and ib.rsu_answered
             with ib.cv:
                 ib.deciding = -1  # nothing more answers this step (not even our own Tick(act) below)

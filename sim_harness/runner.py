@@ -258,15 +258,14 @@ def run_scenario(
 
             bar = tqdm(total=n_steps, unit="step", desc=f"{scenario.name}/{strategy}", mininterval=0.5, leave=False)
         for k in range(n_steps):
-            strat.before_step(world)  # may run the last step's bookkeeping (world.defer) while it waits
+            strat.before_step(world)
             ev = world.step()
-            world.defer(metrics.update, world.frame, ev, getattr(strat, "controlled_now", None))
+            metrics.update(world.frame, ev, getattr(strat, "controlled_now", None))
             strat.after_step(world, ev)
             if recorder is not None:
                 recorder.log_step(world, strat)
             if bar is not None and k % 10 == 9:
                 bar.update(10)
-        world.run_deferred()
     except (KeyboardInterrupt, _Terminate):
         partial = True
     except BaseException as exc:  # still write what we have, then re-raise

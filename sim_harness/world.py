@@ -14,8 +14,6 @@ import io
 import math
 import os
 import sys
-from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -257,7 +255,6 @@ class World:
         self.annotation_columns: dict[str, tuple[str, Any]] = {}
         self._schema_frozen = False
         self._pending_ann: dict[str, dict[str, Any]] = {}
-        self._deferred: deque[tuple[Callable, tuple]] = deque()  # bookkeeping run_deferred() does
         self.frame_annotations: dict[str, dict[str, Any]] = {}
         self.meter_state: str | None = None
         self._mode_exact: set[str] = set()
@@ -378,7 +375,6 @@ class World:
     def step(self) -> StepEvents:
         """Advance SUMO by one step; read all vehicles; log the truth row group."""
         ls, tc = self._ls, self._tc
-        self.run_deferred()  # what nobody ran while waiting: the queue never outlives a step
         ls.simulationStep()
         self.step_index += 1
         self.t = self.step_index * self.dt
@@ -397,7 +393,7 @@ class World:
         self.frame = self._read_frame(ls.vehicle.getAllSubscriptionResults())
         self._states = None
         if self._writer is not None:
-            self.defer(self._writer.append, self.frame, self._pending_ann)
+            self._writer.append(self.frame, self._pending_ann)
         self.frame_annotations = self._pending_ann  # the strategy's columns for this frame
         self._pending_ann = {}
         return StepEvents(departed, arrived, collisions, teleports, pairs)
@@ -591,31 +587,15 @@ class World:
                 self.declare_columns(**{name: kind})
         self._pending_ann.setdefault(vid, {}).update(cols)
 
-    # ------------------------------------------------------------------ bookkeeping
-    def defer(self, fn: Callable, *args) -> None:
-        """Queue the bookkeeping of a step (the trajectory row group, the metrics), to run in order
-        by run_deferred(): a strategy that waits on other processes calls it while it waits, so
-        the bookkeeping leaves the critical path; step() runs what is left before SUMO advances."""
-        self._deferred.append((fn, args))
-
-    def run_deferred(self) -> None:
-        while self._deferred:
-            fn, args = self._deferred.popleft()
-            fn(*args)
-
     # ------------------------------------------------------------------ closing
     def close(self) -> None:
-        """Run the deferred bookkeeping, close SUMO (writes tripinfo.xml), flush trajectories.
-        Idempotent."""
+        """Close SUMO (writes tripinfo.xml) and flush trajectories. Idempotent."""
         if self.closed:
             return
         self.closed = True
         try:
-            try:
-                self.run_deferred()
-            finally:
-                if self._writer is not None:
-                    self._writer.close()
+            if self._writer is not None:
+                self._writer.close()
         finally:
             try:
                 self._ls.close()

@@ -201,19 +201,3 @@ def test_libsumo_pyarrow_warning_stays_off_stdout():
     code = "from sim_harness.sumo import import_libsumo; import_libsumo(); print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout == "ok\n"
-
-
-def test_deferred_bookkeeping_runs_in_order_before_sumo_advances_and_at_close(tmp_path):
-    """world.defer: the trajectory rows and the metrics of a step may wait until the next step, never
-    longer; what is pending when the world closes still reaches the file (an interrupted run too)."""
-    seen = []
-    with World(_scenario(), 1, 0.1, tmp_path, demand=_demand([("m000000", 0.0, 0)])) as w:
-        for _ in range(5):
-            w.step()
-            k = w.step_index
-            w.defer(lambda a, b: seen.append((a, b, w.step_index)), k, "first")
-            w.defer(lambda a, b: seen.append((a, b, w.step_index)), k, "second")
-        assert seen == [(k, tag, k) for k in range(1, 5) for tag in ("first", "second")]  # step 5's still pending
-    assert seen[-2:] == [(5, "first", 5), (5, "second", 5)]  # run by close()
-    steps = pq.read_table(tmp_path / "trajectories.parquet").column("step").to_pylist()
-    assert steps == [1, 2, 3, 4, 5]  # every row, the last one written at close

@@ -148,18 +148,18 @@ def test_a_singular_step_raises_linalg_error():
         finite_horizon(fm.A, fm.B, np.zeros((2, 2)), 5, np.zeros((4, 4)), None, np.zeros((4, 4)), np.zeros(4))
 
 
-def _direct_qp(A, B, Qs, qs, Rs, S_N, V_N, x0, w=None):
+def _direct_qp(A, B, Qs, qs, Rs, S_N, V_N, x0, w):
     """Oracle for time-varying weights: the inputs that minimise the stacked quadratic cost
-    sum_k 1/2 x'Q_k x - q_k'x + 1/2 u'R_k u + 1/2 x_N'S_N x_N - V_N'x_N, by one linear solve."""
+    sum_k 1/2 x'Q_k x - q_k'x + 1/2 u'R_k u + 1/2 x_N'S_N x_N - V_N'x_N (x+ = A x + B u + w_k),
+    by one linear solve."""
     m, n = B.shape
     N = len(Rs)
-    w = np.zeros(m) if w is None else w
     Phi = np.zeros(((N + 1) * m, N * n))
     psi = np.zeros((N + 1) * m)
     x = x0.copy()
     psi[:m] = x
     for k in range(N):
-        x = A @ x + w
+        x = A @ x + w[k]
         psi[(k + 1) * m:(k + 2) * m] = x
         for j in range(k + 1):
             Phi[(k + 1) * m:(k + 2) * m, j * n:(j + 1) * n] = np.linalg.matrix_power(A, k - j) @ B
@@ -173,7 +173,7 @@ def _direct_qp(A, B, Qs, qs, Rs, S_N, V_N, x0, w=None):
 
 @pytest.mark.parametrize("m,n,N,seed", [(3, 1, 6, 0), (5, 2, 10, 1), (8, 3, 15, 2)])
 def test_finite_horizon_with_dense_model_and_time_varying_weights_matches_a_direct_solve(m, n, N, seed):
-    """A dense A, B (no string-model zeros; a few exact zeros put in) and per-step Q_k, q_k, R_k, w."""
+    """A dense A, B (no string-model zeros; a few exact zeros put in) and per-step Q_k, q_k, R_k, w_k."""
     rng = np.random.default_rng(seed)
     A = rng.normal(0, 0.4, (m, m)) + np.eye(m)
     B = rng.normal(0, 1.0, (m, n))
@@ -183,7 +183,7 @@ def test_finite_horizon_with_dense_model_and_time_varying_weights_matches_a_dire
     Rs = [np.diag(rng.uniform(0.2, 2.0, n)) for _ in range(N)]
     qs = [rng.normal(size=m) for _ in range(N)]
     S_N, V_N = np.eye(m) * 2.0, rng.normal(size=m)
-    w = rng.normal(0, 0.1, m)
+    w = rng.normal(0, 0.1, (N, m))
     x0 = rng.normal(size=m)
     sol = finite_horizon(A, B, np.array(Rs), N, np.array(Qs), np.array(qs), S_N, V_N, w)
     X, U = simulate(A, B, sol.K, sol.ff, x0, w)
@@ -226,3 +226,42 @@ def test_the_compiled_closed_loop_matches_the_plain_numpy_law(with_plan):
     assert np.allclose(U, Uo, rtol=1e-12, atol=1e-12) and np.allclose(X, Xo, rtol=1e-12, atol=1e-9)
     assert (U == 2.0).any() and (U == -3.0).any()  # both bounds were active
     assert ((U > -3.0) & (U < 0.0) & np.isclose(U, -Xo[:-1, n:] / dt)).any()  # the no-reversing floor too
+
+
+def test_the_compiled_lu_solve_pivots_takes_several_right_hand_sides_and_reports_singular_matrices():
+    """Against numpy's LAPACK solve: a matrix that needs row swaps (zero leading pivot), and one that
+    is singular only after elimination."""
+    from rsu import _kernels
+
+    _kernels.warm_up()
+    G = np.array([[0.0, 2.0, 1.0], [1.0, 1.0, 0.0], [4.0, -1.0, 3.0]])
+    rhs = np.arange(12.0).reshape(3, 4)
+    out = np.empty((3, 4))
+    assert _kernels._lu_solve(G.copy(), rhs.copy(), out)
+    assert np.allclose(out, np.linalg.solve(G, rhs), rtol=1e-13, atol=1e-13)
+    S = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 7.0], [3.0, 6.0, 1.0]])  # column 2 = 2 x column 1
+    assert not _kernels._lu_solve(S, rhs.copy(), out)
+
+
+def test_the_kernels_refuse_arrays_of_the_wrong_shape():
+    """The compiled loops do not check bounds: the wrappers do, with the argument's name."""
+    fm = full_model(2, 0.1)
+    with pytest.raises(ValueError, match="S_N: expected shape"):
+        finite_horizon(fm.A, fm.B, np.eye(2), 5, np.eye(4), None, np.eye(5), np.zeros(4))
+    with pytest.raises(ValueError, match="V_N: expected shape"):
+        finite_horizon(fm.A, fm.B, np.eye(2), 5, np.eye(4), None, np.eye(4), np.zeros(3))
+    from rsu._kernels import clipped_closed_loop
+
+    with pytest.raises(ValueError, match="x0: expected shape"):
+        clipped_closed_loop(fm.A, fm.B, np.zeros(3), 5, np.empty((0, 2, 4)), np.empty((0, 2)), 0, np.zeros((2, 4)),
+                            np.zeros(2), np.zeros(2), -3.0, 2.0, 0.1)
+
+
+def test_processes_that_run_no_tracker_do_not_import_numba():
+    """Agents and pool workers (and the CLI's other commands) stay light: numba loads on first use."""
+    import subprocess
+    import sys
+
+    code = "import sys, vehicle_agent.process, sim_harness.cli; print('numba' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
