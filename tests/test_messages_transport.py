@@ -72,6 +72,11 @@ def vehicle_main(connect: str) -> dict:
         assert rsu_done, "no final ack from the RSU"
         last = rsu_done[0].seq
         assert cmds.wait_for({VID: last}, TIMEOUT), "commands missing"
+        # the RSU's two bad payloads came before its final ack, but on another key: another callback
+        # thread, so the ack can be handled first; wait (bounded) for the command subscriber to catch up
+        end = time.monotonic() + TIMEOUT
+        while sum(cmds.rejects.as_dict().values()) < 2 and time.monotonic() < end:
+            time.sleep(0.002)
         delivered = []
         while (due := cmds.inbox.next_due()) is not None:  # the vehicle's clock walks through due times
             delivered += [c.seq for c in cmds.pop_due(due)]
