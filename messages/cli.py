@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 from messages.errors import UserError
@@ -19,3 +21,16 @@ def standalone(name: str, register: Callable[[argparse._SubParsersAction], None]
     except UserError as exc:
         print(f"ecoramp {name}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def ignore_terminal_interrupt_if_child() -> None:
+    """A child of the harness (`--lifeline`) leaves a terminal's Ctrl-C to the harness, which stops
+    it in order. Called at the top of a process module, before its slow imports."""
+    if "--lifeline" in sys.argv:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def stop_on_signals(stop: threading.Event, lifeline: bool) -> None:
+    """SIGTERM (and SIGINT, unless the process is the harness's child) sets `stop`."""
+    for sig in (signal.SIGTERM,) if lifeline else (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())

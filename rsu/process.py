@@ -19,14 +19,14 @@ import json
 import math
 import os
 import queue
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
-if "--lifeline" in sys.argv:  # a child of the harness: a terminal's Ctrl-C is the harness's to handle
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (it stops us in order; set before the slow imports)
+from messages.cli import ignore_terminal_interrupt_if_child, standalone, stop_on_signals
+
+ignore_terminal_interrupt_if_child()  # before the slow imports
 
 import numpy as np
 import zenoh
@@ -554,8 +554,7 @@ def _cli(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     mode = "router" if args.listen or not args.connect else "client"
     stop = threading.Event()
-    for sig in (signal.SIGTERM,) if args.lifeline else (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop, args.lifeline)
     if args.lifeline:
         threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
     with open_session(mode, args.connect, args.listen, args.zenoh_config) as session:
@@ -568,8 +567,6 @@ def _cli(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from messages.cli import standalone
-
     return standalone("rsu", register, argv)
 
 

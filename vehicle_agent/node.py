@@ -24,7 +24,7 @@ import time
 import zenoh
 
 from messages import j2735, keys
-from messages.clock import CLOCK_SKEW_TOL_S
+from messages.clock import LockstepClock
 from messages.codec import RejectCounter
 from messages.impairment import LinkCounters, LinkModel
 from messages.schema import Ack, AccelCommand, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
@@ -57,7 +57,7 @@ class AgentNode:
         self.core = AgentCore(cfg)
         self.lockstep = clock_mode == "lockstep"
         self.clock = clock  # realtime: the shared wall-paced sim clock (messages.clock.WallClock)
-        self._skew_tol = clock.skew_tol_s if clock is not None and not self.lockstep else CLOCK_SKEW_TOL_S  # sim s
+        self._skew_tol = (clock or LockstepClock).skew_tol_s  # sim s: the clock's own rule
         self.uplink = LinkCounters()  # sent
         self.rejects = RejectCounter()
         self.missing_cmds = 0

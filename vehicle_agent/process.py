@@ -11,13 +11,13 @@ import argparse
 import base64
 import json
 import os
-import signal
 import sys
 import threading
 from pathlib import Path
 
-if "--lifeline" in sys.argv:  # a child of the harness: a terminal's Ctrl-C is the harness's to handle
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # (it stops us in order; set before the slow imports)
+from messages.cli import ignore_terminal_interrupt_if_child, standalone, stop_on_signals
+
+ignore_terminal_interrupt_if_child()  # before the slow imports
 
 from messages import keys
 from messages.clock import WallClock
@@ -94,8 +94,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     downlink: LinkModel | None = None if spec.downlink.ideal else downlink_model
     wall = WallClock(conf["epoch"], conf["speed"]) if conf["clock"] == "realtime" else None
     stop = threading.Event()
-    for sig in (signal.SIGTERM,) if lifeline else (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop, lifeline)
     nodes: dict[str, AgentNode] = {}
     lock = threading.Lock()
     connect = conf["connect"] if isinstance(conf["connect"], list) or conf["connect"] is None else [conf["connect"]]
@@ -165,8 +164,6 @@ def _report(path: str | None, stats: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from messages.cli import standalone
-
     return standalone("agent", register, argv)
 
 
