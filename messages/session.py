@@ -49,9 +49,12 @@ def loopback_endpoint(port: int) -> str:
 
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
-    inner = re.search(r'msg: "([^"]*)"', text)  # serde/json5 wrapper around the real message
+    # serde/json5 wrapper around the real message (which may hold escaped quotes), and its place
+    inner = re.search(r'msg: "((?:[^"\\]|\\.)*)"(?:, location: Some\(Location \{ line: (\d+), column: (\d+))?', text)
     if inner:
-        text = inner.group(1)
+        text = re.sub(r"\\(.)", r"\1", inner.group(1))
+        if inner.group(2):
+            text += f" (line {inner.group(2)}, column {inner.group(3)})"
     return text.split(" at /")[0][:300]  # drop the Rust source location
 
 

@@ -62,6 +62,11 @@ def stats_file(boot: int) -> str:
     return STATS_FILE if boot == 0 else f"rsu_stats.restart{boot}.json"
 
 
+def recording_file(boot: int) -> str:
+    """The RSU's part of the recording of an RSU boot: a restart must not overwrite the killed RSU's."""
+    return "rsu.rrd" if boot == 0 else f"rsu.restart{boot}.rrd"
+
+
 class RsuCore:
     """The RSU's decision loop without I/O: delivered BSMs in, `AccelCommand`s and events out.
 
@@ -160,6 +165,11 @@ class RsuCore:
         self.stats["cmd_sent"] += 1
         return AccelCommand(vid=vid, accel=accel, issued_at=t, valid_until=t + self.cmd_validity_s, plan_id=plan,
                             seq=seq, mode=mode)
+
+    def aoi_stats(self) -> dict[str, float | None]:
+        """BSM age of information at delivery over the run so far (ms, nearest rank)."""
+        ages = sorted(self.table.ages)
+        return {"aoi_p50_ms": _ms(_quantile(ages, 0.5)), "aoi_p99_ms": _ms(_quantile(ages, 0.99))}
 
     def pattern(self, order: tuple[str, ...]) -> str:
         return "".join("R" if self.table.origin(v) == "ramp" else "M" for v in order)
@@ -265,8 +275,8 @@ class RsuNode:
                 continue
             self.core.deliver(bsm)
             newest = max(newest, bsm.sim_time)
-            if self.rec is not None:
-                self.rec.bsm(bsm, self.clock.now() if now is None else now)
+            if self.rec is not None:  # on the step's own time (lockstep delivers at t + TIME_EPS)
+                self.rec.bsm(bsm, clock_now)
         return newest
 
     def _decide(self, t: float, live: set[str] | None) -> dict[str, int]:
@@ -365,7 +375,7 @@ class RsuNode:
     def summary(self, final: bool = True) -> dict:
         """The RSU's figures; not `final` (the periodic writes): without the age-of-information
         percentiles, which sort every age of the run so far."""
-        ages = sorted(self.core.table.ages) if final else []
+        aoi = self.core.aoi_stats() if final else {"aoi_p50_ms": None, "aoi_p99_ms": None}
         notice = sorted(self.stats["lost_notice_ms"])
         return {
             "controller": self.core.ctrl.stats(),
@@ -376,8 +386,7 @@ class RsuNode:
             "missing_bsm": self.stats["missing_bsm"],
             "tokens_gone": self.stats["tokens_gone"],
             "lost_notice_ms_max": notice[-1] if notice else None,
-            "aoi_p50_ms": _ms(_quantile(ages, 0.5)),
-            "aoi_p99_ms": _ms(_quantile(ages, 0.99)),
+            **aoi,
             "decide_wall_s": {k: round(v, 3) for k, v in self._wall.items()} if self.lockstep else None,
             "compute_ms": self.core.compute_stats(),
             "warm_up_s": self.stats.get("warm_up_s"),  # realtime: kernels and gain cache, before going live

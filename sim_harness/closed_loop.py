@@ -28,6 +28,7 @@ import math
 import os
 import re
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -49,6 +50,7 @@ from messages.session import Router, configured_endpoints, unbindable, zenoh_con
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
+from rsu.process import recording_file as rsu_recording_file
 from rsu.process import stats_file as rsu_stats_file
 
 from .network import E_MAIN_ACC, through_lane
@@ -109,6 +111,17 @@ def check_control_options(o: dict) -> None:
         raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
     if o.get("pool_cmd") and o.get("placement") != "pooled":
         raise UserError("--opt pool_cmd", "placement=pooled (a pool command starts pool workers)", o.get("placement"))
+    if o.get("pool_cmd"):  # (a program that is not there would fail only once the run had begun)
+        try:
+            argv = shlex.split(o["pool_cmd"])
+        except ValueError as exc:
+            raise UserError("--opt pool_cmd", "a shell-quoted command line", f"{o['pool_cmd']} ({exc})") from None
+        if not argv or shutil.which(argv[0]) is None:
+            raise UserError("--opt pool_cmd", "a command whose program exists here (on PATH, or a path to an "
+                            "executable)", argv[0] if argv else o["pool_cmd"])
+    if o.get("restart_rsu_after", -1.0) >= 0 and o.get("kill_rsu_at", -1.0) < 0:
+        raise UserError("--opt restart_rsu_after", "kill_rsu_at >= 0 as well (it restarts a killed RSU)",
+                        f"kill_rsu_at={o.get('kill_rsu_at')}")
     for key in ("kill_agent_at", "freeze_agent_at"):
         if o.get(key, -1.0) >= 0 and o.get("placement") != "process":
             raise UserError(f"--opt {key}", "placement=process (a pooled agent has no process of its own)",
@@ -233,7 +246,11 @@ class AgentDriven:
         # lane discipline in the RSU's area: mainline buffer start to merging-area end, or further
         # downstream while a vehicle there is under control (see _apply)
         self.discipline_span = (z.main_control[0] - z.main_buffer_max_m, z.merging_area[1])
-        self.controlled_now: set[str] = set()  # read by the metrics (Gap_min on controlled vehicles)
+        self.controlled_now: set[str] = set()  # following a fresh RSU command this step
+        # under RSU control: commanded, or fallen back for want of a fresh command (the agent's own
+        # definition, vehicle_agent.core) -- the metrics' Gap_min set; a lost command must not end
+        # the control episode and restart v_i0
+        self.under_control: set[str] = set()
         self.v_ctrl0: dict[str, float] = {}  # speed when RSU control began (Gap_min = k x v_i0)
         # merge gate: Gap_min = k x v_i0 with the planner's reference margin, so the gap one step later still holds
         self.gap_k = world.scenario.safety.gap_min_headway_s * (1.0 + GAP_REF_MARGIN)  # s
@@ -246,9 +263,10 @@ class AgentDriven:
         self.cmd_ages: list[float] = []
 
     def _apply(self, world, acts: dict[str, Action]) -> None:
-        self.controlled_now = {v for v, a in acts.items() if a.mode == "commanded"}  # for the metrics
+        self.controlled_now = {v for v, a in acts.items() if a.mode == "commanded"}
+        self.under_control = {v for v, a in acts.items() if a.mode in ("commanded", "fallback")}
         states = world.states()
-        self.v_ctrl0 = {v: self.v_ctrl0.get(v, states[v].speed) for v in self.controlled_now}
+        self.v_ctrl0 = {v: self.v_ctrl0.get(v, states[v].speed) for v in self.under_control}
         lo, hi = self.discipline_span  # ... reaching as far downstream as a vehicle under control
         hi = max([hi] + [states[v].s for v in self.controlled_now])
         b = world.decel_max
@@ -392,7 +410,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                   "speed": o["speed"], "impairment": self.spec.to_dict()}
         self.rsu_conf = {**common, **rsu_config(run)}
         if run.record:  # the RSU writes its part of the recording under the same id
-            self.rsu_conf["record"] = {"path": str(self.out / "rsu.rrd"), "run_id": run.run_id}
+            self.rsu_conf["record"] = {"path": str(self.out / rsu_recording_file(0)), "run_id": run.run_id}
             self._cmd_log: list[AccelCommand] = []
             self._cmd_seen: dict[str, int] = {}  # vid -> newest command seq seen on the bus
             self._down_model = None if self.spec.downlink.ideal else link_models(self.spec, run.seed)[1]
@@ -425,6 +443,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.inbox.rsu_alive = False
         conf = self.rsu_conf if warm_up_budget_s is None else {**self.rsu_conf, "warm_up_budget_s": warm_up_budget_s}
         conf = {**conf, "boot": restart}  # the site's boot counter: its command seqs continue above the last's
+        if "record" in conf:  # beside its predecessor's file, which the viewer opens with it
+            conf["record"] = {**conf["record"], "path": str(self.out / rsu_recording_file(restart))}
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
                "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")

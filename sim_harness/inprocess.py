@@ -112,6 +112,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
                 "cmd_late": down["late"],
                 "cmd_age_p50_ms": float(np.percentile(ages, 50)) if ages.size else None,
                 "cmd_age_p99_ms": float(np.percentile(ages, 99)) if ages.size else None,
+                **self.rsu.aoi_stats(),
                 "impairment": self.spec.to_dict(),
             },
             "control": {

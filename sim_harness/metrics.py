@@ -15,7 +15,8 @@ step is credited the rest of its route, s_end - s_last, and that step's dt):
     to gap < Gap_min) while the follower is between its control zone start and the end of
     the merging area; gap_violation_s is the time spent so;
   * gap_violations_controlled: the same constraint where the paper imposes it, on vehicles
-    under RSU control (the strategy says which, per step), with v_i0 their speed when their
+    under RSU control (the strategy says which, per step: following a command, or fallen back
+    while a command is stale), with v_i0 their speed when their
     control began (group formation, Section II-A); a vehicle whose control began with its gap
     already short is counted once in gap_inherited_controlled, not as a violation, until its
     gap recovers;

@@ -90,6 +90,12 @@ def _impaired(summary: dict) -> bool:
     return False
 
 
+def _drill(summary: dict) -> bool:
+    """A robustness drill (killed or frozen agent, killed RSU): not the paper's experiment."""
+    rb = summary.get("robustness") or {}
+    return bool(rb.get("kills")) or (rb.get("rsu_restarts") or 0) > 0 or (rb.get("rsu_down_steps") or 0) > 0
+
+
 def _policy(run_dir: Path, summary: dict) -> str:
     if not summary.get("run", {}).get("strategy", "").startswith("optimal_control"):
         return ""
@@ -118,7 +124,7 @@ def collect(paths: list[str | Path]) -> Collected:
             raise UserError("RUN_DIR", "a run directory with summary.json, or a folder holding run directories", str(p))
     col = Collected()
     seen: dict[tuple, Path] = {}
-    skipped = {"partial": [], "impaired": [], "duplicate": [], "unreadable": []}
+    skipped = {"partial": [], "impaired": [], "drill": [], "duplicate": [], "unreadable": []}
     for d in dict.fromkeys(found):
         try:
             s = json.loads((d / "summary.json").read_text())
@@ -135,6 +141,9 @@ def collect(paths: list[str | Path]) -> Collected:
         if _impaired(s):
             skipped["impaired"].append(d)
             continue
+        if _drill(s):
+            skipped["drill"].append(d)
+            continue
         k = (run.scenario, run.strategy, run.policy, run.seed, run.duration_s)
         if k in seen:
             skipped["duplicate"].append(d)
@@ -142,6 +151,7 @@ def collect(paths: list[str | Path]) -> Collected:
         seen[k] = d
         col.runs.append(run)
     why = {"partial": "interrupted or failed (run.partial)", "impaired": "impaired communication (see ecoramp study)",
+           "drill": "robustness drill (a killed or frozen agent, a killed RSU)",
            "duplicate": "same scenario, strategy, seed and duration as another run", "unreadable": "unreadable summary.json"}
     for k, ds in skipped.items():
         if ds:

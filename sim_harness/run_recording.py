@@ -16,10 +16,12 @@ Split (libsumo holds the GIL, so a thread would not help):
   `__main__` script, which breaks scripts without a main guard): imports rerun, builds the
   static part (lane shapes, zones), replays the steps into the same `Recorder` calls the
   in-process recorder made -- so the file's content is identical -- and closes the file (footer)
-  on end of input: the parent's close() OR its death. It ignores SIGINT (inherited as SIG_IGN
-  from birth), so Ctrl-C reaches only the harness, which then closes the pipe normally and the
-  file holds every finished step. It runs at lower priority (nice +10, SCHED_BATCH): on a busy
-  machine the simulation keeps the core and the writer catches up at the end.
+  on end of input: the parent's close() OR its death. It never takes SIGINT or SIGTERM (blocked
+  from birth: it inherits the mask the harness holds while starting it), so Ctrl-C, or a SIGTERM
+  to the whole process group (`timeout`, a job scheduler), reaches only the harness, which then
+  closes the pipe normally and the file holds every finished step. It runs at lower priority
+  (nice +10, SCHED_BATCH): on a busy machine the simulation keeps the core and the writer
+  catches up at the end.
 - errors: the child reports its exception on a status pipe and exits; the parent raises it, with
   the child's message, at the next batch or at close(). A writer that dies silently or stops
   reading for `WRITER_TIMEOUT_S` raises instead of hanging.
@@ -45,6 +47,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from messages.errors import RunFailure
 
 from .demand import ORIGIN_MAIN
 from .network import E_MAIN_ACC, E_MAIN_DOWN, E_MAIN_UP, E_RAMP, E_RAMP_END
@@ -175,7 +179,8 @@ def _writer_main(data_fd: int, status_fd: int) -> int:
     """The writer process: the static spec, then batches from `data_fd` until end of input, then
     the file's footer. Reports ("ok", stats) or ("error", type name, message, traceback) on
     `status_fd`. Returns the exit code (0 ok, 1 error)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the harness's to handle
+    for sig in (signal.SIGINT, signal.SIGTERM):  # the harness's to handle (blocked from birth anyway)
+        signal.signal(sig, signal.SIG_IGN)
     _yield_to_harness()
     data = Connection(data_fd, writable=False)
     status = Connection(status_fd, readable=False)
@@ -218,8 +223,8 @@ def _writer_main(data_fd: int, status_fd: int) -> int:
 # ----------------------------------------------------------------------------------------- parent
 
 
-class RecordingWriterError(RuntimeError):
-    """The writer process failed without a report (died, or stopped making progress)."""
+class RecordingWriterError(RunFailure):
+    """The writer process failed: died, stopped making progress, or could not write (an OSError)."""
 
 
 def _child_exception(report: tuple) -> BaseException:
@@ -233,8 +238,8 @@ def _child_exception(report: tuple) -> BaseException:
         exc = cls(message) if isinstance(cls, type) and issubclass(cls, Exception) else None
     except Exception:  # noqa: BLE001
         exc = None
-    if exc is None:
-        exc = RecordingWriterError(f"{name}: {message}")
+    if exc is None or isinstance(exc, OSError):  # a disk or file problem, not a bug: one line for the user
+        exc = RecordingWriterError(f"the recording writer failed: {name}: {message}")
     exc.add_note(f"raised in the recording writer process:\n{tb.rstrip()}")
     return exc
 
@@ -264,17 +269,16 @@ def _signals_held():
 
 
 @contextmanager
-def _sigint_ignored():
-    """SIGINT ignored while the writer is spawned: SIG_IGN survives exec, so the child ignores
-    Ctrl-C from its first instruction, before its own handler set-up runs."""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is None:
-        yield
-        return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+def _interrupts_blocked():
+    """SIGINT and SIGTERM blocked while the writer is started: the mask survives fork and exec, so
+    the child never takes them, from its first instruction on; ours stay pending and are taken
+    when the block ends (ignoring them instead would lose a Ctrl-C that came meanwhile)."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, old)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 class RunRecorder:
@@ -293,7 +297,8 @@ class RunRecorder:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PROJECT_ROOT), env.get("PYTHONPATH")) if p)
         try:
-            with _sigint_ignored():
+            # a Ctrl-C meanwhile is raised as the block ends: the pipes close below, and the writer exits
+            with _interrupts_blocked():
                 self._proc = subprocess.Popen(
                     [sys.executable, "-c", _BOOT, str(data_r), str(status_w)],
                     pass_fds=(data_r, status_w), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, env=env,

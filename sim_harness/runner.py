@@ -217,10 +217,17 @@ def run_scenario(
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError("--out", "a directory that can be created and written", f"{out_dir}: {exc.strerror}") from None
-    for name in OUTPUT_FILES:
-        (out_dir / name).unlink(missing_ok=True)
-    for old in [*out_dir.glob("rsu_stats.restart*.json"), *out_dir.glob("rsu_stats*.json.tmp")]:
-        old.unlink()  # (rsu.process.stats_file of a restart; a killed RSU's unfinished write)
+    try:
+        for name in OUTPUT_FILES:
+            (out_dir / name).unlink(missing_ok=True)
+        for old in [*out_dir.glob("rsu_stats.restart*.json"), *out_dir.glob("rsu_stats*.json.tmp"),
+                    *out_dir.glob("rsu.restart*.rrd")]:
+            old.unlink()  # (rsu.process.stats_file / recording_file of a restart; a killed RSU's unfinished write)
+        probe = out_dir / ".ecoramp-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError("--out", "a directory that can be created and written", f"{out_dir}: {exc.strerror}") from None
     run_id = run_id or f"{scenario.name}-{strategy}-seed{seed}-{uuid.uuid4().hex[:8]}"
     ctx = RunContext(scenario, int(seed), out_dir, run_id, strategy, duration, float(step_s), opts, record=record)
     config = {
@@ -260,7 +267,7 @@ def run_scenario(
         for k in range(n_steps):
             strat.before_step(world)
             ev = world.step()
-            metrics.update(world.frame, ev, getattr(strat, "controlled_now", None))
+            metrics.update(world.frame, ev, getattr(strat, "under_control", None))
             strat.after_step(world, ev)
             if recorder is not None:
                 recorder.log_step(world, strat)
@@ -283,7 +290,10 @@ def run_scenario(
             extra = {"strategy_finish_error": repr(exc)}
             if error is None:
                 error = exc
-        world.close()
+        try:
+            world.close()
+        except Exception as exc:  # nor a failing parquet close the summary and the CSVs
+            error = error or exc
     try:
         wall = time.perf_counter() - wall0
         summary = metrics.summary()
@@ -305,8 +315,6 @@ def run_scenario(
             "sumo_version": sumo_version(),
             "out_dir": str(out_dir),
         }
-        if error is not None:
-            summary["run"]["error"] = repr(error)
         for key, section in extra.items():  # a strategy adds sections, and keys to the runner's own
             if isinstance(section, dict) and isinstance(summary.get(key), dict):
                 for k, v in section.items():
@@ -315,10 +323,16 @@ def run_scenario(
                 summary.setdefault(key, section)
         if recorder is not None:
             try:
-                if hasattr(recorder, "log_summary"):
-                    recorder.log_summary(summary)
-            finally:
-                recorder.close()
+                try:
+                    if hasattr(recorder, "log_summary"):
+                        recorder.log_summary(summary)
+                finally:
+                    recorder.close()
+            except Exception as exc:  # the recording failed: the run's own files are still written
+                error = error or exc
+                summary["run"]["recording_error"] = str(exc)
+        if error is not None:
+            summary["run"]["error"] = repr(error)
         (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
         _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows())
         _write_csv(out_dir / "timeseries.csv", [

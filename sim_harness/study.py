@@ -68,6 +68,7 @@ from typing import Any
 import numpy as np
 
 from messages.errors import UserError
+from messages.impairment import JITTER_DISTS, LOSS_MODELS
 
 PLAN_VERSION = 1  # part of every run key: bump when the meaning of a resolved config changes
 CI_LEVEL = 0.95  # two-sided confidence level of the aggregate's intervals
@@ -118,6 +119,9 @@ METRICS: dict[str, str] = {
     "collisions": "vehicle pairs SUMO reported colliding",
     "gap_violations": "Gap_min episodes, any follower in the control/merging zones",
     "gap_violations_controlled": "Gap_min episodes of followers under RSU control (the paper's constraint)",
+    "gap_violation_s": "follower-seconds below Gap_min in the control/merging zones (s)",
+    "gap_violation_controlled_s": "follower-seconds below Gap_min under RSU control (s)",
+    "gap_inherited_controlled": "followers whose RSU control began below Gap_min (not counted as episodes)",
     "min_gap_m": "smallest bumper-to-bumper gap (m)",
     "min_time_headway_s": "smallest time headway gap/v (s)",
     "ttc_events": "episodes of time-to-collision < 1.5 s",
@@ -135,10 +139,12 @@ METRICS: dict[str, str] = {
     "fuel_vs_ideal_pct": "overall mpg change vs the ideal run, same strategy and seed (%)",
     "wall_s": "wall time of the run (s)",
 }
-PLOT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_ideal_pct", "gap_violations_controlled", "collisions", "min_time_headway_s",
+PLOT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_ideal_pct", "gap_violations_controlled",
+                "gap_violation_controlled_s", "gap_violation_s", "collisions", "min_time_headway_s",
                 "cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms", "bsm_delivered_ratio",
                 "cmd_delivered_ratio", "fallback_share")
-REPORT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_ideal_pct", "gap_violations_controlled", "collisions", "min_time_headway_s",
+REPORT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_ideal_pct", "gap_violations_controlled",
+                  "gap_violation_controlled_s", "gap_violation_s", "collisions", "min_time_headway_s",
                   "cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms", "bsm_delivered_ratio",
                   "cmd_delivered_ratio", "fallback_share")
 PARAM_COLUMNS = (*LINK_OPTIONS, *CONTROL_KEYS, "placement", "clock")
@@ -412,10 +418,15 @@ class RunSpec:
         return f"{self.scenario.name}_{self.strategy}_s{self.seed}_{self.key[:12]}"
 
 
-def _normalize(opts: dict[str, Any]) -> None:
+def _normalize(opts: dict[str, Any], where: dict[str, str]) -> None:
     """Equal runs get equal configs: a loss rate of 0 is loss model "none" with burst length 1, and a
-    jitter of 0 has no distribution (every jitter_dist then gives delay = latency)."""
+    jitter of 0 has no distribution (every jitter_dist then gives delay = latency). The names it
+    replaces are checked first: a misspelt one must not pass because its run did not need it."""
     for ln in LINKS:
+        for key, allowed in (("loss", LOSS_MODELS), ("jitter_dist", JITTER_DISTS)):
+            v = opts.get(f"{ln}_{key}")
+            if v is not None and v not in allowed:
+                raise UserError(where.get(f"{ln}_{key}", f"options.{ln}_{key}"), f"one of {', '.join(allowed)}", v)
         if opts.get(f"{ln}_loss_rate", 0.0) == 0.0:
             opts[f"{ln}_loss"] = "none"
             opts[f"{ln}_burst_len"] = 1.0
@@ -515,11 +526,11 @@ def plan(study: Study) -> list[RunSpec]:
                         for t in _expand(k):
                             raw[t] = v
                             where[t] = f"{g.where}.{k}"
-                    _normalize(raw)
+                    _normalize(raw, where)
                     points.append((g.name, combo, raw, where))
             if not study.grids:
                 base = dict(study.options)
-                _normalize(base)
+                _normalize(base, study.options_where)
                 points.append(("", {}, base, dict(study.options_where)))
             for gname, combo, raw, where in points:
                 ideal_raw = {k: v for k, v in raw.items() if k not in LINK_OPTIONS}
@@ -876,6 +887,9 @@ def run_metrics(summary: dict) -> dict[str, float | None]:
         "collisions": _num_or_none(sf.get("collisions")),
         "gap_violations": _num_or_none(sf.get("gap_violations")),
         "gap_violations_controlled": _num_or_none(sf.get("gap_violations_controlled")),
+        "gap_violation_s": _num_or_none(sf.get("gap_violation_s")),
+        "gap_violation_controlled_s": _num_or_none(sf.get("gap_violation_controlled_s")),
+        "gap_inherited_controlled": _num_or_none(sf.get("gap_inherited_controlled")),
         "min_gap_m": _num_or_none(sf.get("min_gap_m")),
         "min_time_headway_s": _num_or_none(sf.get("min_time_headway_s")),
         "ttc_events": _num_or_none(sf.get("ttc_events")),
@@ -1420,7 +1434,10 @@ def write_report(study: Study, runs: list[RunSpec], rows: list[dict], aggs: list
               "`beyond ideal`: the same rule, but counting only Gap_min violations and collisions beyond those of "
               "the ideal run of the same seed: it separates what the link breaks from what the controller does "
               "anyway with perfect communication.", ""]
-    L += ["## Aggregate (mean ± half-width of the 95 % CI across seeds, Student t)", ""]
+    L += ["## Aggregate (mean ± half-width of the 95 % CI across seeds, Student t)", "",
+          "Percentile columns (p50, p99) are the mean of each seed's own percentile, not a percentile of the pooled "
+          "runs. Command age counts commanded steps only: with fallback on, a command older than the timeout is not "
+          "applied, so its p99 stops at `cmd_timeout_s`, and it is n/a when no command is ever fresh.", ""]
     heads_m = ["mobility mph", "mpg", "Δ mobility vs ideal %", "Δ mpg vs ideal %", "Gap_min viol. (ctrl)", "collisions", "min headway s", "cmd age p50 ms",
                "cmd age p99 ms", "AoI p50 ms", "AoI p99 ms", "BSM delivered", "cmd delivered", "fallback share"]
     L += ["| scenario | strategy | configuration | n | " + " | ".join(heads_m) + " |", "|---" * (4 + len(heads_m)) + "|"]

@@ -122,6 +122,16 @@ def _leader_ids(f: Frame) -> np.ndarray:
     return ids[np.where(f.leader >= 0, f.leader, len(f.ids))]
 
 
+def _warm_arrow() -> None:
+    """Import pyarrow, its parquet writer and the pandas it loads on the first object column now,
+    before the step loop: imported lazily at the first flush, a Ctrl-C landing inside that import
+    left half-initialised modules for the wind-up's flush (and cost a 0.2 s stall at step 100)."""
+    import pyarrow as pa  # noqa: PLC0415
+    import pyarrow.parquet  # noqa: F401, PLC0415
+
+    pa.array(np.array([""], dtype=object), type=pa.string())
+
+
 class _TrajectoryWriter:
     """Appends frames to a parquet file in row groups (closed cleanly on close())."""
 
@@ -131,6 +141,7 @@ class _TrajectoryWriter:
         self.buf: list[tuple[Frame, dict[str, dict[str, Any]]]] = []
         self.writer = None
         self.schema = None
+        _warm_arrow()
 
     def append(self, frame: Frame, annotations: dict[str, dict[str, Any]]) -> None:
         self.buf.append((frame, annotations))

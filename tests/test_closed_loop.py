@@ -184,6 +184,19 @@ def test_pooled_placement_gives_byte_identical_trajectories(ideal, tmp_path):
     assert p["control"]["decisions"] == s["control"]["decisions"]
 
 
+def test_in_process_twin_reports_what_the_distributed_run_reports(ideal, tmp_path):
+    """The in-process twin (same RsuCore and AgentCore, no Zenoh): the same trajectories, byte for
+    byte, and the same V2X figures, age of information included."""
+    from sim_harness.runner import run_scenario
+    from sim_harness.scenario import load_scenario
+
+    out, s = ideal
+    p = run_scenario(load_scenario("scenario1"), "optimal_control_inproc", 3, tmp_path, duration_s=60.0, progress=False)
+    assert (tmp_path / "trajectories.parquet").read_bytes() == (out / "trajectories.parquet").read_bytes()
+    for k in ("bsm_delivered", "cmd_sent", "cmd_delivered", "cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms"):
+        assert p["v2x"][k] == s["v2x"][k] is not None, k
+
+
 def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     """Realtime (SUMO paced at 2x the wall clock, pool workers, agents and RSU on their own timers):
     commands arrive, are applied while fresh, and nothing is lost on the ideal link."""
@@ -249,6 +262,7 @@ def test_killed_agent_is_noticed_and_the_run_goes_on(tmp_path):
 
 
 @pytest.mark.parametrize("placement", ["pooled", pytest.param("process", marks=pytest.mark.slow)])
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the killed RSU's rsu.rrd
 def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path, placement):
     """While the RSU is down the harness sends Tick(act) itself (agents fall back); the restarted RSU
     sends it again and commands resume."""
@@ -281,6 +295,14 @@ def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path, placeme
     assert s["control"]["groups"] == first["controller"]["groups"] + second["controller"]["groups"]
     assert second["controller"]["groups"] == sum(t >= 30.0 for t in formed)
     assert s["v2x"]["cmd_sent"] == first["cmd_sent"] + second["cmd_sent"]
+    # and in the recording: the killed RSU's file (no footer: SIGKILL) beside its successor's
+    from test_recording_common import read_rows
+
+    decided = sorted(round(d["t"], 6) for d in groups if d["type"] == "decision")
+    killed, restarted = ([round(r["sim_time"] / 1e9, 6) for r in read_rows(tmp_path / name, "/rsu/decisions")]
+                         for name in ("rsu.rrd", "rsu.restart1.rrd"))
+    assert killed and set(killed) <= {t for t in decided if t < 25.0}  # (its last unflushed ones may be missing)
+    assert sorted(restarted) == [t for t in decided if t >= 30.0]
 
 
 def test_a_killed_harness_leaves_no_orphans(tmp_path):
@@ -336,6 +358,10 @@ def test_recording_agrees_with_the_trajectories(ideal):
     recs = [json.loads(line) for line in (out / "decisions.jsonl").read_text().splitlines()]
     chosen = [r["chosen"] for r in recs if r["type"] == "decision"]
     assert [d["chosen"] for d in decisions] == [[">".join(c)] for c in chosen]  # recorded as ["a>b>c"]
+    # every RSU row sits on its step's sim_time (k x 0.1 s, integer ns), as the harness's rows do
+    for entity in ("/v2x/bsm/delivered", "/rsu/decisions", "/world/leader"):
+        got = read_rows(out / "rsu.rrd", entity)
+        assert got and all(r["sim_time"] == r["step"] * 100_000_000 for r in got), entity
 
 
 @pytest.mark.slow

@@ -27,6 +27,8 @@ from sim_harness.scenario import load_scenario, scenario_from_dict
     (["--scenario", "scenario1", "--strategy", "no_control", "--opt", "rate_veh_h=3"], "--opt rate_veh_h"),
     (["--scenario", "scenario1", "--strategy", "ramp_metering", "--opt", "novalue"], "--opt"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--scale-phases"], "--scale-phases"),
+    # an existing directory nobody may write in (sysfs: not even root)
+    (["--scenario", "scenario1", "--strategy", "no_control", "--out", "/sys/kernel"], "--out"),
 ])
 def test_bad_arguments_give_one_line(capsys, argv, needle):
     rc = main(["run", *argv])

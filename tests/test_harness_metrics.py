@@ -119,3 +119,23 @@ def test_inflow_by_phase_counts_merges_and_the_meter_keeps_its_rate(tmp_path):
         assert r["ramp_demand_veh_h"] == ph.ramp_pcu_h
         # travel from the meter to the merge shifts a phase's count by at most a vehicle or two
         assert abs(n - r["q_suggested_veh_h"] * 600.0 / 3600.0) <= 2
+
+
+def test_gap_min_under_control_keeps_v_i0_through_fallback_steps(tmp_path):
+    """30 % loss on both links: agents flicker between commanded and fallback. Control (and v_i0,
+    Section II-A) runs from the first commanded step until release; a fallback step for want of a
+    fresh command is inside it. Oracle: the rule recomputed from the truth file with pandas."""
+    sc = load_scenario("scenario1").with_duration(120.0, scale=True)
+    lossy = {f"{ln}_{k}": v for ln in ("uplink", "downlink") for k, v in (("loss", "bernoulli"), ("loss_rate", 0.3))}
+    s = run_scenario(sc, "optimal_control_inproc", 2, tmp_path, options=lossy, progress=False)
+    t = pq.read_table(tmp_path / "trajectories.parquet",
+                      columns=["step", "vid", "speed", "leader_gap", "mode"]).to_pandas().sort_values(["vid", "step"])
+    ctl = t["mode"].isin(["commanded", "fallback"])
+    began = ctl & ~ctl.groupby(t["vid"]).shift(1, fill_value=False)
+    assert (t["mode"].eq("commanded") & t.groupby("vid")["mode"].shift(1).eq("fallback")).sum() > 20  # flickers
+    episode = began.groupby(t["vid"]).cumsum()
+    v_i0 = t["speed"].where(began).groupby([t["vid"], episode]).transform("first")
+    viol = ctl & (t["leader_gap"] >= 0) & (t["leader_gap"] < sc.safety.gap_min_headway_s * v_i0)
+    sf = s["safety"]
+    assert sf["gap_violation_controlled_s"] == pytest.approx(viol.sum() * 0.1)
+    assert sf["gap_inherited_controlled"] == int((viol & began).sum())

@@ -151,6 +151,8 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"workers": "0"}, "--opt workers", "[1, 64]"),
     ("optimal_control", {"placement": "pooled", "workers": -1}, "--opt workers", "[1, 64]"),
     ("optimal_control", {"pool_cmd": "ssh b ecoramp agent"}, "--opt pool_cmd", "placement=pooled"),
+    ("optimal_control", {"placement": "pooled", "pool_cmd": "/nonexistent/ecoramp agent"}, "--opt pool_cmd", "program exists"),
+    ("optimal_control", {"restart_rsu_after": 5}, "--opt restart_rsu_after", "kill_rsu_at"),
     ("optimal_control", {"router_listen": "bogus"}, "--opt router_listen", "Zenoh endpoints"),
     ("optimal_control", {"zenoh_config": "/nonexistent/z.json5"}, "--opt zenoh_config", "Zenoh JSON5 config"),
     # parsed by Zenoh, but no router could listen there: probed before the run directory is touched

@@ -233,6 +233,12 @@ def test_config_defaults_and_file_precedence(tmp_path):
         with pytest.raises(UserError) as info:
             zenoh_config(**kwargs)
         assert info.value.field == field and "\n" not in str(info.value)
+    # Zenoh's own words, whole (they quote the bad value) and where
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text('{ scouting: { multicast: { enabled: "nope" } } }')
+    with pytest.raises(UserError) as info:
+        zenoh_config("client", config_file=str(wrong))
+    assert 'invalid type: string "nope", expected a boolean (line 1, column ' in str(info.value)
 
 
 def test_router_helper_and_unreachable_router():

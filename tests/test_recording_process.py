@@ -300,7 +300,10 @@ def test_harness_killed_writer_finishes_the_file_and_exits(tmp_path):
                               np.c_[x, y].astype(np.float32).reshape(-1, 2))
 
 
-def test_ctrl_c_mid_run_leaves_a_complete_file(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_ctrl_c_mid_run_leaves_a_complete_file(tmp_path, sig):
+    """SIGINT to the process group is a terminal's Ctrl-C; SIGTERM to it is `timeout`, a job
+    scheduler or `kill -- -PGID`: the writer never takes either, the harness winds up."""
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "sim_harness.cli", "run", "--scenario", "scenario1", "--strategy", "no_control",
            "--duration", "900", "--out", str(out), "--quiet", "--no-progress"]
@@ -315,7 +318,7 @@ def test_ctrl_c_mid_run_leaves_a_complete_file(tmp_path):
                 break
             time.sleep(0.3)
         assert proc.poll() is None and len(seen) >= 200, "the run did not get going"
-        os.killpg(proc.pid, signal.SIGINT)  # harness AND writer get it
+        os.killpg(proc.pid, sig)  # harness AND writer get it
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

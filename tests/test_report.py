@@ -59,14 +59,17 @@ def runs(tmp_path_factory):
         "rm1": _run(base / "rm1", "ramp_metering", 1),
         "oc1": _run(base / "oc1", "optimal_control", 1, "placement=pooled", "workers=1"),
     }
-    # inputs the report must leave out: an impaired and an interrupted copy of real runs
-    for name, src, edit in (("oc_lat", "oc1", "impaired"), ("rm_partial", "rm1", "partial")):
+    # inputs the report must leave out: an impaired, a robustness-drill and an interrupted copy of real runs
+    for name, src, edit in (("oc_lat", "oc1", "impaired"), ("oc_drill", "oc1", "drill"), ("rm_partial", "rm1", "partial")):
         d = base / "extra" / name
         shutil.copytree(dirs[src], d)
         s = json.loads((d / "summary.json").read_text())
         if edit == "impaired":
             s["v2x"]["impairment"]["downlink"]["latency_s"] = 0.2
             s["run"]["seed"] = 7
+        elif edit == "drill":  # kill_rsu_at / restart_rsu_after
+            s["robustness"]["rsu_restarts"], s["robustness"]["rsu_down_steps"] = 1, 50
+            s["run"]["seed"] = 9
         else:
             s["run"]["partial"] = True
             s["run"]["seed"] = 8
@@ -125,6 +128,7 @@ def test_report_table_on_real_runs(runs, tmp_path, capsys):
     assert "Shortened runs" in text
     # what was left out, and said so
     assert "skipped 1 run(s): impaired communication" in text and "skipped 1 run(s): interrupted" in text
+    assert "skipped 1 run(s): robustness drill" in text
     assert "No runs for scenario2" in text
 
 

@@ -45,6 +45,9 @@ def _study(text: str, tmp_path: Path):
         ("[sweep]\nloss = ['gilbert_elliott']\nloss_rate = [0.6]\n", "sweep.loss_rate", "burst_len/(burst_len+1)"),
         ("[sweep]\nloss = ['bernoulli']\nloss_rate = [0.1]\nburst_len = [3]\n", "sweep.burst_len", "gilbert_elliott"),
         ("[sweep]\nloss = ['lossy']\n", "sweep.loss", "'bernoulli'"),
+        # misspelt names that a zero rate or jitter would have made moot
+        ("uplink_jitter_dist = 'gauss'\n[sweep]\nlatency_ms = [0, 100]\n", "options.uplink_jitter_dist", "normal, uniform"),
+        ("downlink_loss = 'burst'\n[sweep]\nlatency_ms = [0, 100]\n", "options.downlink_loss", "bernoulli"),
         ("[sweep]\nfallback = ['yes']\n", "sweep.fallback", "booleans"),
         ("[sweep]\ncmd_timeout_s = [0]\n", "sweep.cmd_timeout_s", "> 0"),
         ("[sweep]\nlatency = [1]\n", "sweep.latency", "one of"),
