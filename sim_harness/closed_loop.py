@@ -268,11 +268,12 @@ class AgentDriven:
         states = world.states()
         self.v_ctrl0 = {v: self.v_ctrl0.get(v, states[v].speed) for v in self.under_control}
         lo, hi = self.discipline_span  # ... reaching as far downstream as a vehicle under control
-        hi = max([hi] + [states[v].s for v in self.controlled_now])
+        hi = max([hi] + [states[v].s for v in self.under_control])
         b = world.decel_max
         for vid in sorted(acts):
             a = acts[vid]
             commanded = a.mode == "commanded"
+            controlled = vid in self.under_control  # (a fallback step keeps the plan's lane)
             st = states[vid]
             in_acc_lane = st.edge == E_MAIN_ACC and st.lane == 0
             # The plan knows neither the lane end nor an uncontrolled vehicle in its way: closer to
@@ -294,9 +295,9 @@ class AgentDriven:
                 # other through lanes, inside the RSU's area: a cut-in into the merge lane lands,
                 # unplanned, in front of a vehicle tracking its plan (SUMO's lane changer accepts a
                 # few metres ahead of a slower follower), below that follower's Gap_min.
-                world.hold_lane(vid, commanded or (through_lane(st.edge, st.lane) > 0 and lo <= st.s <= hi))
+                world.hold_lane(vid, controlled or (through_lane(st.edge, st.lane) > 0 and lo <= st.s <= hi))
             else:  # a controlled ramp vehicle changes lanes once, to merge (gate or SUMO), then keeps its lane
-                world.hold_lane(vid, commanded and not in_acc_lane)
+                world.hold_lane(vid, controlled and not in_acc_lane)
             world.annotate(vid, mode=a.mode, cmd_accel=a.accel if a.mode == "commanded" else float("nan"),
                            cmd_age_s=a.cmd_age_s)
             if self.last_action.get(vid) is not a:

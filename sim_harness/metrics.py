@@ -16,7 +16,8 @@ step is credited the rest of its route, s_end - s_last, and that step's dt):
     the merging area; gap_violation_s is the time spent so;
   * gap_violations_controlled: the same constraint where the paper imposes it, on vehicles
     under RSU control (the strategy says which, per step: following a command, or fallen back
-    while a command is stale), with v_i0 their speed when their
+    while a command is stale -- after an RSU kill, the dead plan's vehicles stay so, unreleased,
+    until the new RSU commands or releases them), with v_i0 their speed when their
     control began (group formation, Section II-A); a vehicle whose control began with its gap
     already short is counted once in gap_inherited_controlled, not as a violation, until its
     gap recovers;

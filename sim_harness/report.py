@@ -90,10 +90,24 @@ def _impaired(summary: dict) -> bool:
     return False
 
 
-def _drill(summary: dict) -> bool:
-    """A robustness drill (killed or frozen agent, killed RSU): not the paper's experiment."""
+DRILL_OPTIONS = ("kill_agent_at", "freeze_agent_at", "kill_rsu_at")  # optimal_control's robustness drills
+
+
+def _drill(run_dir: Path, summary: dict) -> bool:
+    """A robustness drill (a killed or frozen agent, a killed RSU): not the paper's experiment."""
     rb = summary.get("robustness") or {}
-    return bool(rb.get("kills")) or (rb.get("rsu_restarts") or 0) > 0 or (rb.get("rsu_down_steps") or 0) > 0
+    if rb.get("kills") or (rb.get("rsu_restarts") or 0) > 0:
+        return True
+    try:
+        opts = tomllib.loads((run_dir / "config.toml").read_text()).get("strategy_options", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return False
+    return any(isinstance(opts.get(k), (int, float)) and opts[k] >= 0 for k in DRILL_OPTIONS)
+
+
+def _rsu_down(summary: dict) -> bool:
+    """The RSU was down for part of the run (without a drill: it died)."""
+    return ((summary.get("robustness") or {}).get("rsu_down_steps") or 0) > 0
 
 
 def _policy(run_dir: Path, summary: dict) -> str:
@@ -124,7 +138,7 @@ def collect(paths: list[str | Path]) -> Collected:
             raise UserError("RUN_DIR", "a run directory with summary.json, or a folder holding run directories", str(p))
     col = Collected()
     seen: dict[tuple, Path] = {}
-    skipped = {"partial": [], "impaired": [], "drill": [], "duplicate": [], "unreadable": []}
+    skipped = {"partial": [], "impaired": [], "drill": [], "rsu_down": [], "duplicate": [], "unreadable": []}
     for d in dict.fromkeys(found):
         try:
             s = json.loads((d / "summary.json").read_text())
@@ -141,8 +155,11 @@ def collect(paths: list[str | Path]) -> Collected:
         if _impaired(s):
             skipped["impaired"].append(d)
             continue
-        if _drill(s):
+        if _drill(d, s):
             skipped["drill"].append(d)
+            continue
+        if _rsu_down(s):
+            skipped["rsu_down"].append(d)
             continue
         k = (run.scenario, run.strategy, run.policy, run.seed, run.duration_s)
         if k in seen:
@@ -152,6 +169,7 @@ def collect(paths: list[str | Path]) -> Collected:
         col.runs.append(run)
     why = {"partial": "interrupted or failed (run.partial)", "impaired": "impaired communication (see ecoramp study)",
            "drill": "robustness drill (a killed or frozen agent, a killed RSU)",
+           "rsu_down": "the RSU was down for part of the run (see summary.json robustness)",
            "duplicate": "same scenario, strategy, seed and duration as another run", "unreadable": "unreadable summary.json"}
     for k, ds in skipped.items():
         if ds:

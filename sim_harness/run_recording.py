@@ -270,9 +270,10 @@ def _signals_held():
 
 @contextmanager
 def _interrupts_blocked():
-    """SIGINT and SIGTERM blocked while the writer is started: the mask survives fork and exec, so
-    the child never takes them, from its first instruction on; ours stay pending and are taken
-    when the block ends (ignoring them instead would lose a Ctrl-C that came meanwhile)."""
+    """SIGINT and SIGTERM blocked in this thread (the one that forks) while the writer is started:
+    the mask survives fork and exec, so the child never takes them, from its first instruction on.
+    Our own process still takes them (another thread's C handler, or this one's when the block
+    ends): ignoring them instead, as before, lost a Ctrl-C that came meanwhile."""
     held = {signal.SIGINT, signal.SIGTERM}
     old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
     try:
@@ -297,7 +298,8 @@ class RunRecorder:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(_PROJECT_ROOT), env.get("PYTHONPATH")) if p)
         try:
-            # a Ctrl-C meanwhile is raised as the block ends: the pipes close below, and the writer exits
+            # a Ctrl-C meanwhile raises here (in Popen or as the block ends): the pipes close below, and
+            # the writer, at end of input, exits
             with _interrupts_blocked():
                 self._proc = subprocess.Popen(
                     [sys.executable, "-c", _BOOT, str(data_r), str(status_w)],

@@ -290,9 +290,11 @@ def run_scenario(
             extra = {"strategy_finish_error": repr(exc)}
             if error is None:
                 error = exc
+        world_error = None
         try:
             world.close()
         except Exception as exc:  # nor a failing parquet close the summary and the CSVs
+            world_error = exc
             error = error or exc
     try:
         wall = time.perf_counter() - wall0
@@ -333,6 +335,8 @@ def run_scenario(
                 summary["run"]["recording_error"] = str(exc)
         if error is not None:
             summary["run"]["error"] = repr(error)
+        if world_error is not None and world_error is not error:  # (trajectories.parquet may be incomplete)
+            summary["run"]["world_close_error"] = repr(world_error)
         (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
         _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows())
         _write_csv(out_dir / "timeseries.csv", [

@@ -299,10 +299,15 @@ def test_killed_rsu_makes_agents_fall_back_and_restart_resumes(tmp_path, placeme
     from test_recording_common import read_rows
 
     decided = sorted(round(d["t"], 6) for d in groups if d["type"] == "decision")
-    killed, restarted = ([round(r["sim_time"] / 1e9, 6) for r in read_rows(tmp_path / name, "/rsu/decisions")]
-                         for name in ("rsu.rrd", "rsu.restart1.rrd"))
+    def on_file(name: str) -> list[float]:
+        return [round(r["sim_time"] / 1e9, 6) for r in read_rows(tmp_path / name, "/rsu/decisions")]
+
+    assert sorted(on_file("rsu.restart1.rrd")) == [t for t in decided if t >= 30.0]
+    try:  # the kill falls between the RSU's flushes (every 10 s), but under load its sink may be mid-write
+        killed = on_file("rsu.rrd")
+    except RuntimeError as exc:  # a torn last message: the reader stops there
+        pytest.skip(f"the killed RSU's rsu.rrd was torn by the SIGKILL: {exc}")
     assert killed and set(killed) <= {t for t in decided if t < 25.0}  # (its last unflushed ones may be missing)
-    assert sorted(restarted) == [t for t in decided if t >= 30.0]
 
 
 def test_a_killed_harness_leaves_no_orphans(tmp_path):

@@ -121,21 +121,38 @@ def test_inflow_by_phase_counts_merges_and_the_meter_keeps_its_rate(tmp_path):
         assert abs(n - r["q_suggested_veh_h"] * 600.0 / 3600.0) <= 2
 
 
-def test_gap_min_under_control_keeps_v_i0_through_fallback_steps(tmp_path):
-    """30 % loss on both links: agents flicker between commanded and fallback. Control (and v_i0,
-    Section II-A) runs from the first commanded step until release; a fallback step for want of a
-    fresh command is inside it. Oracle: the rule recomputed from the truth file with pandas."""
+def _controlled_gap_oracle(t, modes: tuple[str, ...], k: float) -> tuple[float, int, "pd.Series", "pd.Series"]:
+    """Gap_min under control recomputed from the truth file: control spans = consecutive steps in
+    `modes`, v_i0 = speed at a span's first step; (seconds below, inherited, violation mask, span start)."""
+    ctl = t["mode"].isin(modes)
+    began = ctl & ~ctl.groupby(t["vid"]).shift(1, fill_value=False)
+    v_i0 = t["speed"].where(began).groupby([t["vid"], began.groupby(t["vid"]).cumsum()]).transform("first")
+    viol = ctl & (t["leader_gap"] >= 0) & (t["leader_gap"] < k * v_i0)
+    return round(float(viol.sum()) * 0.1, 6), int((viol & began).sum()), viol, began
+
+
+@pytest.mark.parametrize("seed, link", [
+    (2, {f"{ln}_{k}": v for ln in ("uplink", "downlink") for k, v in (("loss", "bernoulli"), ("loss_rate", 0.3))}),
+    # every command arrives stale: fallback all along (slow: ~45 s, the RSU re-solves as its plan is never followed)
+    pytest.param(1, {"downlink_latency_ms": 400.0}, marks=pytest.mark.slow),
+], ids=["lossy-flickering", "stale-all-along"])
+def test_gap_min_under_control_keeps_v_i0_through_fallback_steps(tmp_path, seed, link):
+    """Control (and v_i0, Section II-A) runs from the first commanded or fallback step until release:
+    a fallback step for want of a fresh command is inside it. Oracle: the rule recomputed from the
+    truth file with pandas; the old rule (commanded steps only) must give something else here."""
+    import pandas as pd  # noqa: F401  (the oracle's types)
+
     sc = load_scenario("scenario1").with_duration(120.0, scale=True)
-    lossy = {f"{ln}_{k}": v for ln in ("uplink", "downlink") for k, v in (("loss", "bernoulli"), ("loss_rate", 0.3))}
-    s = run_scenario(sc, "optimal_control_inproc", 2, tmp_path, options=lossy, progress=False)
+    s = run_scenario(sc, "optimal_control_inproc", seed, tmp_path, options=link, progress=False)
     t = pq.read_table(tmp_path / "trajectories.parquet",
                       columns=["step", "vid", "speed", "leader_gap", "mode"]).to_pandas().sort_values(["vid", "step"])
-    ctl = t["mode"].isin(["commanded", "fallback"])
-    began = ctl & ~ctl.groupby(t["vid"]).shift(1, fill_value=False)
-    assert (t["mode"].eq("commanded") & t.groupby("vid")["mode"].shift(1).eq("fallback")).sum() > 20  # flickers
-    episode = began.groupby(t["vid"]).cumsum()
-    v_i0 = t["speed"].where(began).groupby([t["vid"], episode]).transform("first")
-    viol = ctl & (t["leader_gap"] >= 0) & (t["leader_gap"] < sc.safety.gap_min_headway_s * v_i0)
+    k = sc.safety.gap_min_headway_s
+    secs, inherited, viol, _ = _controlled_gap_oracle(t, ("commanded", "fallback"), k)
     sf = s["safety"]
-    assert sf["gap_violation_controlled_s"] == pytest.approx(viol.sum() * 0.1)
-    assert sf["gap_inherited_controlled"] == int((viol & began).sum())
+    assert round(sf["gap_violation_controlled_s"], 6) == secs and sf["gap_inherited_controlled"] == inherited
+    old_secs, old_inherited, *_ = _controlled_gap_oracle(t, ("commanded",), k)
+    assert (old_secs, old_inherited) != (secs, inherited)  # the run tells the two rules apart
+    if "downlink_latency_ms" in link:
+        assert secs > 0 and (viol & t["mode"].eq("fallback")).any() and not t["mode"].eq("commanded").any()
+    else:  # flickers between commanded and fallback
+        assert (t["mode"].eq("commanded") & t.groupby("vid")["mode"].shift(1).eq("fallback")).sum() > 20

@@ -443,3 +443,12 @@ if __name__ == "__main__":
     result = vehicle_main(a.connect) if a.role == "vehicle" else rsu_main(a.connect)
     print(json.dumps(result))
     sys.stdout.flush()
+
+
+def test_zenoh_error_text_is_one_line_with_its_place():
+    from messages.session import _one_line
+
+    raw = ('JSON error: Message { msg: "unknown field `mdoe`,\\nexpected one of `mode`, \\"id\\"", '
+           'location: Some(Location { line: 3, column: 5 }) } at /root/.cargo/zenoh-config/src/lib.rs:1484.')
+    assert _one_line(Exception(raw)) == 'unknown field `mdoe`, expected one of `mode`, "id" (line 3, column 5)'
+    assert _one_line(Exception("no route at /root/.cargo/x.rs:9")) == "no route"
