@@ -70,7 +70,9 @@ import numpy as np
 from messages.errors import UserError
 from messages.impairment import JITTER_DISTS, LOSS_MODELS
 
-PLAN_VERSION = 1  # part of every run key: bump when the meaning of a resolved config changes
+# part of every run key: bump when the meaning of a resolved config changes, or what a run of it does
+# (2: under RSU control includes fallback steps -- metric and lane discipline -- so impaired runs differ)
+PLAN_VERSION = 2
 CI_LEVEL = 0.95  # two-sided confidence level of the aggregate's intervals
 DEGRADATION_PCT = 5.0  # %: "mobility or fuel more than 5 % worse than the ideal run" (issue 7)
 STOP_GRACE_S = 30.0  # s (wall): a stopped run writes its partial results, then SIGKILL
