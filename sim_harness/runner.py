@@ -248,15 +248,26 @@ def run_scenario(
     metrics = Metrics(scenario, world.network, world.demand, world.dt)
     strat = cls()
     recorder = None
-    old_term = signal.getsignal(signal.SIGTERM)
+    old_term, old_int = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    # The signals taken. A handler's exception raised while this thread runs a callback that catches
+    # everything (Zenoh runs a local subscriber's callback on the publishing thread) is lost there:
+    # the step loop raises it again.
+    stop: list[type[BaseException]] = []
 
     def _on_term(signum, frame):
+        stop.append(_Terminate)
         raise _Terminate()
+
+    def _on_int(signum, frame):
+        stop.append(KeyboardInterrupt)
+        raise KeyboardInterrupt()
 
     bar = None
     extra: dict[str, Any] = {}
     try:
         signal.signal(signal.SIGTERM, _on_term)
+        if old_int is signal.default_int_handler:  # (a caller that ignores Ctrl-C keeps ignoring it)
+            signal.signal(signal.SIGINT, _on_int)
         if record:
             recorder = _make_recorder(ctx, world)
         strat.start(world, ctx)
@@ -265,6 +276,8 @@ def run_scenario(
 
             bar = tqdm(total=n_steps, unit="step", desc=f"{scenario.name}/{strategy}", mininterval=0.5, leave=False)
         for k in range(n_steps):
+            if stop:
+                raise stop[0]()
             strat.before_step(world)
             ev = world.step()
             metrics.update(world.frame, ev, getattr(strat, "under_control", None))
@@ -281,7 +294,7 @@ def run_scenario(
     finally:
         # a second Ctrl-C or a SIGTERM while the run is being wound up must not lose its files
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         if bar is not None:
             bar.close()
         try:
@@ -348,8 +361,9 @@ def run_scenario(
             for q in metrics.samples
         ])
     finally:
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
+        for sig, handler in ((signal.SIGINT, old_int), (signal.SIGTERM, old_term)):
+            if handler is not None:  # (None: installed outside Python, cannot be put back)
+                signal.signal(sig, handler)
     if error is not None:
         raise error
     return summary

@@ -111,3 +111,29 @@ def test_ctrl_c_keeps_a_partial_run(tmp_path):
     t = pq.read_table(out / "trajectories.parquet")
     assert t.num_rows > 0
     assert (out / "tripinfo.xml").stat().st_size > 0
+
+
+def test_an_interrupt_a_callback_swallowed_still_stops_the_run(tmp_path, monkeypatch):
+    """Zenoh runs a local subscriber's callback on the publishing thread, and the transport's callback
+    wrapper catches everything (it must never raise into Zenoh): a Ctrl-C landing there is swallowed.
+    The runner remembers the signal and stops at the next step."""
+    import signal
+
+    from sim_harness import runner
+    from sim_harness.strategies import Strategy
+
+    class SwallowsAnInterrupt(Strategy):
+        def before_step(self, world):
+            if world.step_index == 5:
+                try:
+                    signal.raise_signal(signal.SIGINT)  # the handler raises here ...
+                except BaseException:  # noqa: BLE001 -- ... and a catch-all callback eats it
+                    pass
+
+    monkeypatch.setattr(runner, "load_strategy", lambda name: SwallowsAnInterrupt)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)  # (an xdist worker may ignore SIGINT)
+    try:
+        s = runner.run_scenario(load_scenario("scenario1"), "no_control", 1, tmp_path, duration_s=60.0, progress=False)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert s["run"]["partial"] is True and s["run"]["steps"] <= 7
