@@ -62,8 +62,7 @@ def riccati_backward(A, B, Rs, Qs, qs, S_N, V_N, ws, affine: bool):
     for name, a, shape in (("A", A, (m, m)), ("R", Rs, (N, n, n)), ("Q", Qs, (N, m, m)), ("q", qs, (N, m)),
                            ("S_N", S_N, (m, m)), ("V_N", V_N, (m,)), ("w", ws, (N, m))):
         _shape(name, a, shape)
-    if not _loaded:
-        _load()
+    warm_up()
     return _riccati(A, B, Rs, Qs, qs, S_N, V_N, ws, bool(affine))
 
 
@@ -80,8 +79,7 @@ def clipped_closed_loop(A, B, x0, steps: int, planK, planff, j0: int, Kx, c0, dc
                            ("plan K", planK, (W, n, 2 * n)), ("plan ff", planff, (W, n)), ("Kx", Kx, (n, 2 * n)),
                            ("dc", dc, (n,))):
         _shape(name, a, shape)
-    if not _loaded:
-        _load()
+    warm_up()
     return _closed_loop(A, B, x0, int(steps), planK, planff, int(j0), Kx, c0, dc, float(acc_min),
                         float(acc_max), float(dt))
 

@@ -98,11 +98,16 @@ def _drill(run_dir: Path, summary: dict) -> bool:
     rb = summary.get("robustness") or {}
     if rb.get("kills") or (rb.get("rsu_restarts") or 0) > 0:
         return True
-    try:
-        opts = tomllib.loads((run_dir / "config.toml").read_text()).get("strategy_options", {})
-    except (OSError, tomllib.TOMLDecodeError):
-        return False
+    opts = _strategy_options(run_dir)
     return any(isinstance(opts.get(k), (int, float)) and opts[k] >= 0 for k in DRILL_OPTIONS)
+
+
+def _strategy_options(run_dir: Path) -> dict:
+    """The run's resolved strategy options, from its config.toml ({} if unreadable)."""
+    try:
+        return tomllib.loads((run_dir / "config.toml").read_text()).get("strategy_options", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
 
 
 def _rsu_down(summary: dict) -> bool:
@@ -116,10 +121,7 @@ def _policy(run_dir: Path, summary: dict) -> str:
     pol = summary.get("control", {}).get("policy")
     if pol:
         return pol
-    try:
-        return tomllib.loads((run_dir / "config.toml").read_text()).get("strategy_options", {}).get("policy", "optimal")
-    except (OSError, tomllib.TOMLDecodeError):
-        return "optimal"
+    return _strategy_options(run_dir).get("policy", "optimal")
 
 
 def collect(paths: list[str | Path]) -> Collected:

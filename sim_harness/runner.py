@@ -254,20 +254,18 @@ def run_scenario(
     # the step loop raises it again.
     stop: list[type[BaseException]] = []
 
-    def _on_term(signum, frame):
-        stop.append(_Terminate)
-        raise _Terminate()
-
-    def _on_int(signum, frame):
-        stop.append(KeyboardInterrupt)
-        raise KeyboardInterrupt()
+    def _raising(exc: type[BaseException]):
+        def handler(signum, frame):
+            stop.append(exc)
+            raise exc()
+        return handler
 
     bar = None
     extra: dict[str, Any] = {}
     try:
-        signal.signal(signal.SIGTERM, _on_term)
+        signal.signal(signal.SIGTERM, _raising(_Terminate))
         if old_int is signal.default_int_handler:  # (a caller that ignores Ctrl-C keeps ignoring it)
-            signal.signal(signal.SIGINT, _on_int)
+            signal.signal(signal.SIGINT, _raising(KeyboardInterrupt))
         if record:
             recorder = _make_recorder(ctx, world)
         strat.start(world, ctx)

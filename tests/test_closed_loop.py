@@ -410,3 +410,13 @@ def test_agents_may_use_a_command_for_as_long_as_their_timeout(tmp_path):
     assert s["control"]["commanded_steps"] > 500 and s["control"]["fallback_steps"] == 0
     assert ages.round(6).eq(0.4).all()
     assert s["v2x"]["cmd_late"] == 0
+
+
+def test_in_process_age_of_information_is_the_uplink_delay(tmp_path):
+    """Oracle: the configured link. A fixed 200 ms uplink delivers every BSM two steps after it was
+    sent, so the RSU's age of information is 200 ms at p50 and p99; 250 ms rounds up to the next
+    step the RSU decides at (300 ms)."""
+    for lat, age in ((200.0, 200.0), (250.0, 300.0)):
+        s, _ = _inproc(tmp_path / str(lat), 30.0, uplink_latency_ms=lat)
+        v = s["v2x"]
+        assert v["aoi_p50_ms"] == pytest.approx(age, abs=1e-6) and v["aoi_p99_ms"] == pytest.approx(age, abs=1e-6), v
