@@ -174,6 +174,15 @@ class Grid:
         """Numeric keys with more than one value: what the plots put on the x axis."""
         return [k for k, v in self.values.items() if k in PLOT_AXES and len(v) > 1]
 
+    @property
+    def critical_axes(self) -> list[str]:
+        """The link axes critical values are stated along: those with more than one value, else (a
+        one-point sweep, e.g. `loss_rate = [0.3]`, compared with the ideal runs alone) its keys set
+        off their ideal value."""
+        multi = [k for k in self.axes if k in CRITICAL_AXES]
+        return multi or [k for k, v in self.values.items()
+                         if k in CRITICAL_AXES and v[0] != LINK_DEFAULTS[_base_key(k)]]
+
 
 @dataclass
 class Study:
@@ -338,24 +347,41 @@ def _parse_options(raw: Any, impaired: list[str]) -> tuple[dict[str, Any], dict[
         raise UserError("options", "a table of strategy options", raw)
     if raw and not impaired:
         raise UserError("options", "a study with an impaired strategy in study.strategies", sorted(raw))
-    known = set()
+    kinds: dict[str, type] = {}
     for s in impaired:
-        known |= set(load_strategy(s).OPTIONS)
+        kinds.update({k: spec[0] for k, spec in load_strategy(s).OPTIONS.items()})
     out, where = {}, {}
     for key, value in raw.items():
         if key in LINK_KEYS:
             targets = _expand(key)
-        elif key in known:
+        elif key in kinds:
             targets = [key]
         else:
             raise UserError(f"options.{key}", f"an option of {', '.join(impaired)} "
-                            f"({', '.join(sorted(known | set(LINK_KEYS)))})", key)
+                            f"({', '.join(sorted(set(kinds) | set(LINK_KEYS)))})", key)
         if isinstance(value, (dict, list)):
             raise UserError(f"options.{key}", "a single value (sweep lists go in [sweep])", value)
+        _check_toml_type(f"options.{key}", kinds[targets[0]], value)
         for t in targets:
             out[t] = value
             where[t] = f"options.{key}"
     return out, where
+
+
+_TOML_KINDS = {bool: "a boolean (true or false, unquoted)", int: "an integer", float: "a number", str: "a string"}
+
+
+def _check_toml_type(where: str, kind: type, value: Any) -> None:
+    """A study file is typed TOML: `fallback = "false"` is a string, not the boolean the option
+    takes (the string form is only for `ecoramp run --opt KEY=VALUE`)."""
+    if isinstance(value, bool):
+        ok = kind is bool
+    elif isinstance(value, int):
+        ok = kind in (int, float)
+    else:
+        ok = isinstance(value, float) and kind is float or isinstance(value, str) and kind is str
+    if not ok:
+        raise UserError(where, _TOML_KINDS.get(kind, f"a {kind.__name__}"), value)
 
 
 def _parse_grids(raw: Any) -> list[Grid]:
@@ -1136,14 +1162,13 @@ def _short(v) -> str:
     return ("on" if v else "off") if isinstance(v, bool) else f"{v:g}" if isinstance(v, float) else str(v)
 
 
-def series_of(study: Study, runs: list[RunSpec], rows: list[dict], axes: tuple[str, ...]) -> list[Series]:
-    """Every (grid, axis, strategy, other keys) series along the given axes."""
+def series_of(study: Study, runs: list[RunSpec], rows: list[dict], critical: bool = False) -> list[Series]:
+    """Every (grid, axis, strategy, other keys) series along the plots' axes, or (critical) along
+    the axes of critical values (Grid.critical_axes)."""
     row_of = {r["key"]: r for r in rows}
     out: dict[tuple, Series] = {}
     for g in study.grids:
-        for axis in g.axes:
-            if axis not in axes:
-                continue
+        for axis in g.critical_axes if critical else g.axes:
             for run in runs:
                 for gname, combo in run.points:
                     if gname != g.name:
@@ -1179,7 +1204,7 @@ def critical_values(study: Study, runs: list[RunSpec], rows: list[dict]) -> list
     row_of = {r["key"]: r for r in rows}
     lim = study.degradation_pct
     res = []
-    for s in series_of(study, runs, rows, CRITICAL_AXES):
+    for s in series_of(study, runs, rows, critical=True):
         xs = sorted(s.points)
         first: dict[str, float | None] = dict.fromkeys((*CRITERIA, *EXCESS))
         why: dict[float, dict[str, str]] = {}
@@ -1240,7 +1265,7 @@ def make_plots(study: Study, runs: list[RunSpec], rows: list[dict], out: Path) -
         shutil.rmtree(pdir)
     pdir.mkdir()
     files = []
-    series = series_of(study, runs, rows, PLOT_AXES)
+    series = series_of(study, runs, rows)
     baselines: dict[str, dict[str, list[dict]]] = {}
     for r in rows:
         if r["status"] == "ok" and r["uplink_latency_ms"] is None:

@@ -78,6 +78,12 @@ def test_bad_sweep_field_is_named(tmp_path, extra, field, fragment):
         (BASE + "colour = 1\n", "options.colour"),
         (BASE.replace('placement = "pooled"', 'placement = ["pooled"]'), "options.placement"),
         (BASE.replace('placement = "pooled"', "cmd_timeout_s = 'soon'"), "options.cmd_timeout_s"),
+        # typed TOML: the string forms are for `ecoramp run --opt` only
+        (BASE + 'fallback = "false"\n', "options.fallback"),
+        (BASE + "cmd_timeout_s = '0.3'\n", "options.cmd_timeout_s"),
+        (BASE + "workers = 2.5\n", "options.workers"),
+        (BASE + "uplink_latency_ms = true\n", "options.uplink_latency_ms"),
+        (BASE.replace('placement = "pooled"', "placement = 3"), "options.placement"),
         (BASE.replace("[study]", "[study]\nwork = 1"), "study.work"),
         ("[study\n", None),
     ],
@@ -91,6 +97,12 @@ def test_bad_study_table_is_named(tmp_path, text, field):
     else:
         assert msg.startswith(field + ":"), msg
     assert "\n" not in msg
+
+
+def test_typed_options_pass(tmp_path):
+    st = _study(BASE + "fallback = false\ncmd_timeout_s = 1\nworkers = 2\nlatency_ms = 50\n", tmp_path)
+    assert st.options["fallback"] is False and st.options["cmd_timeout_s"] == 1
+    assert st.options["uplink_latency_ms"] == st.options["downlink_latency_ms"] == 50
 
 
 def test_cli_prints_one_line_and_exits_2(tmp_path, capsys):

@@ -98,11 +98,11 @@ def _summary(mob, mpg, gvc, col, *, v2x=True):
     return s
 
 
-def _make(tmp_path, ideal_gap=0):
+def _make(tmp_path, ideal_gap=0, text=STUDY):
     """The synthetic study's plan and rows; ideal_gap: Gap_min violations of seed 2's ideal runs."""
     p = tmp_path / "syn.toml"
-    p.write_text(STUDY)
-    st = parse_study(STUDY, p)
+    p.write_text(text)
+    st = parse_study(text, p)
     runs = plan(st)
     out = tmp_path / "out"
     status = {}
@@ -250,3 +250,18 @@ def test_critical_at_the_ideal_point_and_beyond_it(tmp_path):
     assert off["trigger_vs_ideal"] == "more Gap_min violations than ideal (1/2 seeds); more collisions than ideal (1/2 seeds)"
     assert _crit_text(off).startswith("**0 ms** (Gap_min violated (1/2 seeds) -- already with ideal communication); "
                                       "beyond what the ideal run already shows: **200 ms** (more Gap_min")
+
+
+def test_a_one_point_sweep_is_compared_with_the_ideal_runs(tmp_path):
+    # latency_ms = [200] alone: nothing to plot along, but its critical value is still stated
+    st, runs, rows = _make(tmp_path, text=STUDY.replace("latency_ms = [0, 100, 200]", "latency_ms = [200]"))
+    assert st.grids[0].axes == [] and st.grids[0].critical_axes == ["latency_ms"]
+    crit = {c["fallback"]: c for c in critical_values(st, runs, rows)}
+    assert set(crit) == {True, False}
+    assert crit[True]["tested"] == "200" and crit[True]["critical"] == 200
+    assert crit[True]["trigger"].startswith("mean mobility -5.5 % vs ideal (2 seeds)")
+    assert crit[False]["critical"] == 200 and crit[False]["first_collision"] == 200
+    # a one-point sweep at the ideal value itself states nothing
+    (tmp_path / "zero").mkdir()
+    st0, runs0, rows0 = _make(tmp_path / "zero", text=STUDY.replace("latency_ms = [0, 100, 200]", "latency_ms = [0]"))
+    assert st0.grids[0].critical_axes == [] and critical_values(st0, runs0, rows0) == []
