@@ -206,17 +206,18 @@ def test_a_crashed_run_is_recorded_and_the_rest_go_on(tmp_path):
 
 def test_a_run_over_its_timeout_is_stopped_cleanly_and_recorded(tmp_path):
     study = tmp_path / "slow.toml"
-    # (5 s: the run must have begun stepping, after SUMO, the router, the RSU and the first agents start)
-    study.write_text(TINY.replace("workers = 1\n[options]", "workers = 1\nrun_timeout_s = 5\n[options]", 1)
+    # (15 s: the run must have begun stepping, after SUMO, the router, the RSU and the first agents start;
+    # on a slow, shared 2-core machine that took more than 5 s)
+    study.write_text(TINY.replace("workers = 1\n[options]", "workers = 1\nrun_timeout_s = 15\n[options]", 1)
                      .replace('strategies = ["no_control", "optimal_control"]', 'strategies = ["optimal_control"]')
-                     .replace("latency_ms = [0, 200]", "latency_ms = [0]").replace("duration_s = 30", "duration_s = 600"))
+                     .replace("latency_ms = [0, 200]", "latency_ms = [0]").replace("duration_s = 30", "duration_s = 1200"))
     out = tmp_path / "out"
     t0 = time.monotonic()
     r = subprocess.run(_cmd(str(study), "--out", str(out), "--no-progress"), cwd=ROOT, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 1, r.stderr
-    assert time.monotonic() - t0 < 25  # stopped, not run to its end
+    assert time.monotonic() - t0 < 60  # stopped, not run to its end
     (row,) = pq.read_table(out / "results.parquet").to_pylist()
-    assert row["status"] == "failed" and row["error"].startswith("timeout: still running after run_timeout_s = 5 s")
+    assert row["status"] == "failed" and row["error"].startswith("timeout: still running after run_timeout_s = 15 s")
     s = json.loads((out / row["run_dir"] / "summary.json").read_text())  # the run wound up: partial results
-    assert s["run"]["partial"] is True and 0 < s["run"]["simulated_s"] < 600
+    assert s["run"]["partial"] is True and 0 < s["run"]["simulated_s"] < 1200
