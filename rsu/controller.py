@@ -27,7 +27,9 @@ settle at Gap_min is left to the next decision; the ramp leader's decision waits
 most until half-way through the control zone). Mainline vehicles are the group's slots: a
 lost one (gap still >= Gap_min but closing too fast) ends the mainline list, a gap already
 short is taken and reopened by the filter. v_i0, which defines a member's Gap_min, is its
-speed when its control began (the hold, for a held ramp leader).
+speed when its control began (the hold, for a held ramp leader). The price: a ramp leader
+queued closer than Gap_min (a queue that the group did not absorb) is not held, and may reach
+the trigger before t_proper (README, "Inflow regulation waits for a safe gap").
 
 Merge-order tail rule (`main_tail`): when a non-member follows the group's last mainline
 vehicle in lane 0 within (N + 1) reference slots, the chosen order must end with a mainline

@@ -15,7 +15,11 @@ For the tracker of eq. 3, Q_k = C'QC and q_k = C'Q r_k (y = Cx). Backward recurs
     V_k   = q_k + (A - B K_k)' (V_{k+1} - S_{k+1} w_k)             (eq. 6)
     u_k   = -K_k x_k + ff_k
 
-The feed-forward uses V_{k+1}: the paper prints V_i, a slip (see paper_results.json).
+The feed-forward uses V_{k+1}: the paper prints V_i, a slip (see paper_results.json). Eq. 6 is
+printed as S_i = C'QC + A'S_{i+1} - S_{i+1}B(R + B'S_{i+1}B)^-1 B'S_{i+1}A and called the
+algebraic Riccati equation: the A of the second term and the A' of the third are missing, and
+it is the Riccati difference equation; the form above is the standard one (it equals
+C'QC + A'S_{k+1}A - A'S_{k+1}B G_k^-1 B'S_{k+1}A).
 
 Terminal weight. eq. 5 leaves Q_N free. `terminal="dare"` (the project default) uses the
 infinite-horizon value function: S_N = P (the DARE solution) and V_N = V_ss (the fixed point

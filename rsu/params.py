@@ -24,8 +24,8 @@ FUEL_B1 = 0.02450  # mL/m
 FUEL_B2 = -0.0007415  # mL s/m^2
 FUEL_B3 = 0.00005975  # mL s^2/m^3
 FUEL_C0 = 0.07224  # mL s/m   (per m/s^2 of acceleration)
-FUEL_C1 = 0.09681  # mL/m     (per m/s^2, per m/s)
-FUEL_C2 = 0.001075  # mL s/m^2 (per m/s^2, per (m/s)^2)
+FUEL_C1 = 0.09681  # mL s^2/m^2 (per m/s^2, per m/s)
+FUEL_C2 = 0.001075  # mL s^3/m^3 (per m/s^2, per (m/s)^2)
 ML_PER_GALLON = 3785.411784  # mL/gal (US)
 M_PER_MILE = 1609.344  # m/mi
 

@@ -155,6 +155,35 @@ def test_inflow_regulation_holds_the_next_leader_until_t_proper():
     assert world.veh["r1"]["v"] > 1.0  # slowed, not stopped
 
 
+@pytest.mark.parametrize("safe_admission", [False, True])
+def test_inflow_timing_for_a_queued_ramp_leader(safe_admission):
+    # Ramp demand 500 veh/h against q_suggested 240 veh/h: a queue builds behind each held leader,
+    # at the IDM's T = 1.6 s, inside Gap_min = 2 s x v; the next leader starts in that queue.
+    # Eq. 9: a group forms no earlier than the last one + n_ramp(last) / q_suggested -- the law
+    # itself, without safe admission. With it (the default), a leader whose gap is short is not
+    # held (README, "Inflow regulation waits for a safe gap"): groups then come early.
+    ctl = RampController(ControlConfig(safe_admission=safe_admission))
+    q_sug = 240.0 / 3600.0  # veh/s
+    ctl.set_demand(1600 / 3600, q_suggested=q_sug)
+    world = World({})
+    formed: list[tuple[float, int]] = []
+    n_in = 0
+    for k in range(3000):
+        t = k * DT
+        if k % 72 == 0:  # one ramp vehicle every 7.2 s, entering at 15 m/s
+            world.veh[f"r{n_in:03d}"] = {"origin": "ramp", "s": -400.0, "v": 15.0, "a": 0.0}
+            n_in += 1
+        out = ctl.step(t, world.obs(t))
+        formed += [(t, len(e.ramp)) for e in out.events if isinstance(e, GroupFormed)]
+        world.advance(out.commands)
+    assert len(formed) >= 4
+    early = [t1 - t0 for (t0, n0), (t1, _) in zip(formed, formed[1:]) if t1 - t0 < n0 / q_sug - 0.2]
+    if safe_admission:
+        assert early, formed  # the documented limitation; if this fails, update README
+    else:
+        assert not early, formed
+
+
 def test_malformed_observations_are_counted_not_fatal():
     ctl = RampController()
     bad = {"x": VehicleObs("x", "main", float("nan"), 30.0, 0.0, 0, 0.0),
