@@ -19,8 +19,9 @@ Figures:
 - BSM-to-command loop latency, measured OUTSIDE the system by an observer process (a separate
   Zenoh client of the same router) that subscribes to `ecoramp/<site>/v2x/bsm/*` and `.../v2x/cmd/*`
   and stamps every arrival with CLOCK_MONOTONIC. For each command:
-      loop = arrival(cmd) - arrival(BSM of cmd.vid with sim_time == cmd.issued_at)
-  (the realtime RSU stamps a command with its period's BSM sim time). Also reported:
+      loop = arrival(cmd) - arrival(the newest BSM of cmd.vid that arrived before it)
+  (the realtime RSU decides once per BSM period, once the period's BSMs are in, and dates its
+  commands by its own clock). Also reported:
       reaction = arrival(cmd) - arrival(last BSM of that period, any vehicle): the RSU's own part
                  (it decides once the period's BSMs are in, or 20 ms after the first);
       send_to_cmd = arrival(cmd) - bsm.wall_time (the agent's clock at send; same host): two hops
@@ -48,6 +49,7 @@ benchmarks/results/bench_closed_loop.json.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import os
 import platform
@@ -666,14 +668,17 @@ def loop_latency(obs: dict, ping: dict | None, window: tuple[float, float]) -> d
     round trips are taken over the same stretch of wall time (first to last BSM send in the window)."""
     t0, t1 = window
     wall = [w for _v, st, _t, _a, w, _n in obs["bsms"] if t0 <= st < t1]
-    bsm: dict[tuple[str, float], tuple[int, float]] = {}
+    by_vid: dict[str, list[tuple[int, float, float]]] = {}  # vid -> [(arrival ns, sim time, sent wall s)]
     per_period: dict[float, list[int]] = {}
     sizes = []
     for vid, st, t, _w, sent_w, n in obs["bsms"]:
+        by_vid.setdefault(vid, []).append((t, st, sent_w))
         if t0 <= st < t1:
-            bsm[(vid, st)] = (t, sent_w)  # newest arrival wins (there is one per vehicle and period)
             per_period.setdefault(st, []).append(t)
             sizes.append(n)
+    for rows in by_vid.values():
+        rows.sort()
+    arrivals = {vid: [r[0] for r in rows] for vid, rows in by_vid.items()}
     last = {st: max(ts) for st, ts in per_period.items()}
     loop, react, send = [], [], []
     unmatched = 0
@@ -682,13 +687,15 @@ def loop_latency(obs: dict, ping: dict | None, window: tuple[float, float]) -> d
         if not t0 <= issued < t1:
             continue
         modes[mode] = modes.get(mode, 0) + 1
-        b = bsm.get((vid, issued))
-        if b is None:
+        i = bisect.bisect_left(arrivals.get(vid, []), t) - 1  # the newest BSM of vid in before the command
+        if i < 0:
             unmatched += 1
             continue
-        loop.append((t - b[0]) / 1e6)
-        react.append((t - last[issued]) / 1e6)
-        send.append((w - b[1]) * 1e3)
+        tb, st, sent_w = by_vid[vid][i]
+        loop.append((t - tb) / 1e6)
+        if st in last:
+            react.append((t - last[st]) / 1e6)
+        send.append((w - sent_w) * 1e3)
     agents = [len(v) for v in per_period.values()]
     out = {
         "window_sim_s": [t0, t1],

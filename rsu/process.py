@@ -353,10 +353,15 @@ class RsuNode:
 
     def _run_realtime(self, stop: threading.Event) -> None:
         """Decide once per BSM period, as soon as every known vehicle's BSM of that period has been
-        delivered, or BATCH_WAIT_S after the first one (lost or late BSMs must not stall control)."""
+        delivered, or BATCH_WAIT_S after the first one (lost or late BSMs must not stall control).
+
+        The decision is at the RSU's own clock time, not the BSMs': the table predicts each vehicle
+        to it (so a late BSM shows as age of information, as in lockstep), and the commands are
+        dated by it (so their age at the agent is the downlink's delay alone)."""
         period = -math.inf  # sim time of the last period decided
         pending: float | None = None  # newest period seen, not yet decided
         first_wall = 0.0
+        t_last = -math.inf  # the decision times, kept non-decreasing (the controller requires it)
         while not stop.wait(POLL_S):
             newest = self._deliver(None)
             if newest > period and (pending is None or newest > pending):
@@ -368,8 +373,9 @@ class RsuNode:
             table = self.core.table
             complete = all(table.time(v) >= pending for v in table.vids())
             if complete or time.monotonic() - first_wall >= BATCH_WAIT_S:
-                self._decide(pending, None)
-                self._periodic_stats(pending)
+                t_last = max(t_last, pending, self.clock.now())
+                self._decide(t_last, None)
+                self._periodic_stats(t_last)
                 period, pending = pending, None
 
     def summary(self, final: bool = True) -> dict:

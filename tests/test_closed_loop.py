@@ -215,6 +215,18 @@ def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     assert r["realtime_overruns"] <= 0.05 * s["run"]["steps"]
 
 
+def test_realtime_uplink_delay_is_age_of_information_not_command_age(tmp_path):
+    """Realtime with 200 ms uplink and 150 ms downlink: the RSU decides on its own clock, so a late BSM
+    shows as age of information (~200 ms) and a command's age at the agent is the downlink's (~150 ms),
+    as in lockstep. The RSU used to date its commands by the BSMs' time: every command then arrived
+    350 ms old, past the 0.3 s timeout, and not one step was commanded (AoI read 0)."""
+    s = run(tmp_path, 30.0, "clock=realtime", "placement=pooled", "uplink_latency_ms=200", "downlink_latency_ms=150")
+    v, c = s["v2x"], s["control"]
+    assert 195.0 <= v["aoi_p50_ms"] <= 260.0, v
+    assert 145.0 <= v["cmd_age_p50_ms"] <= 200.0, v
+    assert c["commanded_steps"] > 500 and c["fallback_steps"] <= 0.05 * c["commanded_steps"], c
+
+
 def test_realtime_hung_agent_is_declared_dead_and_its_vehicle_goes_back_to_sumo(tmp_path):
     """SIGSTOP of an agent (realtime): Zenoh sees it alive until its lease ends, but its last action
     must not be replayed: silent for REALTIME_SILENT_S, it is killed and SUMO drives its vehicle."""
