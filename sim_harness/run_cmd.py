@@ -22,6 +22,7 @@ from messages.errors import UserError
 
 from .scenario import BUILTIN, load_scenario
 from .strategies import STRATEGIES, add_strategy_arguments
+from .sumo import STEP_MIN_S
 
 
 def _float(name: str, text: str, *, lo: float | None = None, hi: float | None = None, strict: bool = True) -> float:
@@ -94,7 +95,7 @@ def main(args: argparse.Namespace) -> int:
         seed = -1
     if not 0 <= seed < 2**31:
         raise UserError("--seed", "an integer 0 .. 2147483647", args.seed)
-    step = _float("--step", args.step, lo=0.0, hi=1.0)
+    step = _float("--step", args.step, lo=STEP_MIN_S, hi=1.0, strict=False)
     duration = scenario.total_s
     if args.duration is not None:
         duration = _float("--duration", args.duration, lo=0.0)

@@ -33,7 +33,7 @@ from . import tomlw
 from .metrics import M_PER_MILE, Metrics
 from .scenario import Scenario
 from .strategies import RunContext, load_strategy, resolve_options
-from .sumo import sumo_version
+from .sumo import STEP_MIN_S, sumo_version
 from .world import ROUTES_FILE, SUMO_ERROR_LOG_FILE, SUMO_LOG_FILE, TRAJECTORY_FILE, TRIPINFO_FILE, World
 
 OUTPUT_FILES = (
@@ -209,8 +209,8 @@ def run_scenario(
     duration = float(duration_s if duration_s is not None else scenario.total_s)
     if not duration > 0:
         raise UserError("--duration", "a positive number of seconds", duration_s)
-    if not 0 < step_s <= 1.0:
-        raise UserError("--step", "a step in (0, 1] s", step_s)
+    if not STEP_MIN_S <= step_s <= 1.0:
+        raise UserError("--step", f"a step in [{STEP_MIN_S:g}, 1] s (SUMO's shortest is {STEP_MIN_S:g} s)", step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
     try:

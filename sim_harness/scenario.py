@@ -371,7 +371,11 @@ def load_scenario(spec: str | Path, field_name: str = "--scenario") -> Scenario:
         path = Path(spec_s)
         if path.suffix != ".toml" or not path.is_file():
             raise UserError(field_name, f"{' or '.join(BUILTIN)} or a path to an existing .toml file", spec_s)
-        text = path.read_text()
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise UserError(f"{field_name} {spec_s}", "a UTF-8 text file (TOML)",
+                            f"byte {exc.object[exc.start]:#04x} at offset {exc.start}") from None
         source = str(path)
         default_name = path.stem
     try:

@@ -70,6 +70,8 @@ import numpy as np
 from messages.errors import UserError
 from messages.impairment import JITTER_DISTS, LOSS_MODELS
 
+from .sumo import STEP_MIN_S
+
 # part of every run key: bump when the meaning of a resolved config changes, or what a run of it does
 # (2: under RSU control includes fallback steps -- metric and lane discipline -- so impaired runs differ)
 PLAN_VERSION = 2
@@ -103,7 +105,7 @@ _VALUE_RULES: dict[str, tuple[str, Any, str]] = {
     "burst_len": ("num", lambda v: v >= 1, "a list of numbers >= 1"),
     "jitter_dist": ("str", lambda v: v in JITTER_DISTS, "a list of " + ", ".join(repr(x) for x in JITTER_DISTS)),
     "loss": ("str", lambda v: v in LOSS_MODELS, "a list of " + ", ".join(repr(x) for x in LOSS_MODELS)),
-    "cmd_timeout_s": ("num", lambda v: v > 0, "a list of numbers > 0"),
+    "cmd_timeout_s": ("num", lambda v: 0 < v <= 60, "a list of numbers in (0, 60]"),
     "fallback": ("bool", lambda v: True, "a list of booleans (true, false)"),
     "policy": ("str", lambda v: v in POLICIES, "a list of " + ", ".join(repr(x) for x in POLICIES)),
 }
@@ -285,7 +287,7 @@ def parse_study(text: str, path: Path) -> Study:
     scale = st.get("scale_phases", False)
     if not isinstance(scale, bool):
         raise UserError("study.scale_phases", "true or false", scale)
-    step = _number("study.step_s", st.get("step_s", 0.1), 0.0, 1.0, lo_open=True)
+    step = _number("study.step_s", st.get("step_s", 0.1), STEP_MIN_S, 1.0)
     if "duration_s" not in st and scale:
         raise UserError("study.scale_phases", "to be used with study.duration_s", scale)
     duration = _number("study.duration_s", st["duration_s"], step) if "duration_s" in st else None
@@ -421,7 +423,11 @@ def load_study(path: str | Path) -> Study:
     p = Path(path)
     if p.suffix != ".toml" or not p.is_file():
         raise UserError("STUDY", "a path to an existing .toml study file", str(path))
-    return parse_study(p.read_text(), p)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(str(p), "a UTF-8 text file (TOML)", f"byte {exc.object[exc.start]:#04x} at offset {exc.start}") from None
+    return parse_study(text, p)
 
 
 # ============================================================================ plan

@@ -16,6 +16,7 @@ from pathlib import Path
 from types import ModuleType
 
 _LIBSUMO: ModuleType | None = None
+STEP_MIN_S = 0.001  # s; SUMO refuses a shorter --step-length ("the minimum step-length is 0.001")
 
 
 @contextlib.contextmanager

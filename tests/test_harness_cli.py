@@ -24,6 +24,7 @@ from sim_harness.scenario import load_scenario, scenario_from_dict
     (["--scenario", "scenario1", "--strategy", "no_control", "--duration", "soon"], "--duration"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--seed", "x"], "--seed"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0"], "--step"),
+    (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0.0002"], ">= 0.001"),  # SUMO's least
     (["--scenario", "scenario1", "--strategy", "no_control", "--opt", "rate_veh_h=3"], "--opt rate_veh_h"),
     (["--scenario", "scenario1", "--strategy", "ramp_metering", "--opt", "novalue"], "--opt"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--scale-phases"], "--scale-phases"),
@@ -48,6 +49,11 @@ def test_malformed_toml_field_and_syntax(tmp_path, capsys):
     assert main(["run", "--scenario", str(bad), "--strategy", "no_control"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "valid TOML" in err[0]
+    bad.write_bytes(b"\xff\xfe[[phases]]\n")  # not UTF-8: was a UnicodeDecodeError traceback
+    for argv in (["run", "--scenario", str(bad), "--strategy", "no_control"], ["study", str(bad), "--dry-run"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "a UTF-8 text file (TOML)" in err[0] and "0xff" in err[0], err
 
 
 def _cli(*args, **kw):

@@ -166,7 +166,11 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"uplink_latency_ms": -100}, "--opt uplink_latency_ms", "[0, 60000] ms"),
     ("optimal_control_inproc", {"downlink_jitter_ms": 1e9}, "--opt downlink_jitter_ms", "[0, 60000] ms"),
     ("optimal_control_inproc", {"uplink_loss_rate": 2}, "--opt uplink_loss_rate", "[0, 1)"),
-    ("optimal_control_inproc", {"cmd_timeout_s": 0}, "--opt cmd_timeout_s", "> 0"),
+    ("optimal_control_inproc", {"cmd_timeout_s": 0}, "--opt cmd_timeout_s", "(0, 60]"),
+    # TOML literals (--opt speed=inf is read as one): they passed the > 0 test, then the run failed
+    ("optimal_control", {"speed": float("inf")}, "--opt speed", "finite"),
+    ("optimal_control", {"cmd_timeout_s": 61.0}, "--opt cmd_timeout_s", "(0, 60]"),
+    ("optimal_control_inproc", {"cmd_timeout_s": float("inf")}, "--opt cmd_timeout_s", "(0, 60]"),
 ])
 def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, strategy, opt, field, words):
     """A typo aimed at an existing run directory must not clear it: every option check runs in
