@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from messages.errors import UserError
+from messages.j2735 import LENGTH_MAX, WIDTH_MAX
 
 from .network import NetworkParams
 
@@ -268,6 +269,10 @@ def _build(cls, table: Any, where: str):
     return cls(**kwargs)
 
 
+# what a BSM can carry (J2735 VehicleSize): a longer or wider vehicle could not be sent to the RSU
+_VEHICLE_MAX = {"length_m": LENGTH_MAX, "width_m": WIDTH_MAX}  # m
+
+
 def _validate(sc: Scenario) -> None:
     for i, p in enumerate(sc.phases):
         w = f"phases[{i}]"
@@ -279,12 +284,13 @@ def _validate(sc: Scenario) -> None:
                 raise UserError(f"{w}.{name}", f"a flow below 3600/min_headway_s = {3600 / sc.demand.min_headway_s:g}", q)
     d = sc.demand
     _num("demand.min_headway_s", d.min_headway_s, 0.0, 10.0)
-    _num("demand.main_depart_speed_mps", d.main_depart_speed_mps, 0.0, sc.network.main_speed_mps)
-    _num("demand.ramp_depart_speed_mps", d.ramp_depart_speed_mps, 0.0, sc.network.ramp_speed_mps)
     v = sc.vehicle
+    # SUMO refuses a departure faster than the vehicle type's maxSpeed (= desired_speed_mps)
+    _num("demand.main_depart_speed_mps", d.main_depart_speed_mps, 0.0, min(sc.network.main_speed_mps, v.desired_speed_mps))
+    _num("demand.ramp_depart_speed_mps", d.ramp_depart_speed_mps, 0.0, min(sc.network.ramp_speed_mps, v.desired_speed_mps))
     for name, lo in (("length_m", 1.0), ("width_m", 0.5), ("min_gap_m", 0.0), ("accel_mps2", 0.1),
                      ("decel_mps2", 0.1), ("desired_speed_mps", 1.0), ("headway_s", 0.1), ("delta", 1.0)):
-        _num(f"vehicle.{name}", getattr(v, name), lo)
+        _num(f"vehicle.{name}", getattr(v, name), lo, _VEHICLE_MAX.get(name))
     _num("vehicle.emergency_decel_mps2", v.emergency_decel_mps2, v.decel_mps2)
     _num("vehicle.sigma", v.sigma, 0.0, 1.0)
     if v.car_follow_model not in CAR_FOLLOW_MODELS:

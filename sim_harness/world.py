@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from messages.errors import RunFailure
+
 from .demand import ORIGIN_NAMES, ORIGIN_RAMP, Demand, generate_demand, write_routes
 from .network import E_MAIN_ACC, E_MAIN_DOWN, METER_TLS, Network, build_network
 from .scenario import Scenario
@@ -298,6 +300,9 @@ class World:
         self._redirect_stderr()
         try:
             self._ls.start(args)
+        except self._ls.TraCIException as exc:  # e.g. sumo.extra_args or an emission class it does not know
+            self._restore_stderr()
+            raise RunFailure(f"SUMO refused to start: {exc} (see {self.out_dir / SUMO_LOG_FILE})") from None
         except Exception:
             self._restore_stderr()
             raise
@@ -386,7 +391,10 @@ class World:
     def step(self) -> StepEvents:
         """Advance SUMO by one step; read all vehicles; log the truth row group."""
         ls, tc = self._ls, self._tc
-        ls.simulationStep()
+        try:
+            ls.simulationStep()
+        except (ls.TraCIException, ls.FatalTraCIError) as exc:  # SUMO gives up on the scenario mid-run
+            raise RunFailure(f"SUMO stopped at t = {self.t:g} s: {exc} (see {self.out_dir / SUMO_LOG_FILE})") from None
         self.step_index += 1
         self.t = self.step_index * self.dt
         departed = list(ls.simulation.getDepartedIDList())

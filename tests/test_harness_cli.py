@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
@@ -143,3 +144,15 @@ def test_an_interrupt_a_callback_swallowed_still_stops_the_run(tmp_path, monkeyp
     finally:
         signal.signal(signal.SIGINT, old)
     assert s["run"]["partial"] is True and s["run"]["steps"] <= 7
+
+
+def test_a_scenario_sumo_refuses_is_one_line(tmp_path, capsys):
+    # an emission class SUMO does not know, and an option it cannot parse: SUMO's own words, no traceback
+    base = (Path(__file__).resolve().parent.parent / "sim_harness" / "scenarios" / "scenario1.toml").read_text()
+    for i, extra in enumerate(['[vehicle]\nemission_class = "Nope/Nope"\n', '[sumo]\nextra_args = ["--bogus-option"]\n']):
+        sc = tmp_path / f"s{i}.toml"
+        sc.write_text(base + "\n" + extra)
+        rc = main(["run", "--scenario", str(sc), "--strategy", "no_control", "--duration", "1", "--out",
+                   str(tmp_path / f"o{i}"), "--no-record", "--no-progress"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 1 and len(err) == 1 and err[0].startswith("ecoramp: error: SUMO refused to start: "), err

@@ -56,6 +56,10 @@ def _base():
     ({"metering": {"min_rate_veh_h": 0.0}}, "metering.min_rate_veh_h"),
     ({"demand": {"min_headway_s": True}}, "demand.min_headway_s"),
     ({"colour": "red"}, "colour"),
+    # accepted once, then refused by the codec (a BSM's J2735 size) or by SUMO (depart > maxSpeed)
+    ({"vehicle": {"length_m": 45.0}}, "vehicle.length_m"),
+    ({"vehicle": {"width_m": 11.0}}, "vehicle.width_m"),
+    ({"vehicle": {"desired_speed_mps": 20.0}}, "demand.main_depart_speed_mps"),
 ])
 def test_malformed_fields_name_the_field(patch, field):
     data = {**_base(), **patch}
