@@ -536,28 +536,81 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cli)
 
 
+CONF_KEYS = ("site", "clock", "seed", "epoch", "speed", "control", "demand", "impairment", "cmd_validity_s", "boot",
+             "record", "warm_up_budget_s")
+DEMAND_KEYS = ("t0", "t1", "q_main_per_lane", "q_suggested")  # s, s, veh/s/lane, veh/s (None: max(q_min, C - q_main))
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_conf(conf: dict) -> None:
+    """The RSU's configuration: known keys of the right types (UserError names the key). The
+    control and impairment tables are checked where they are built (ControlConfig, ImpairmentSpec)."""
+    for key in conf:
+        if key not in CONF_KEYS:
+            raise UserError(f"--config {key}", f"one of {', '.join(CONF_KEYS)}", key)
+    if conf.get("clock") not in ("lockstep", "realtime"):
+        raise UserError("--config clock", "lockstep or realtime", conf.get("clock"))
+    seed = conf.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
+        raise UserError("--config seed", "an integer 0 .. 2147483647", seed)
+    for key, ok, expected in (("epoch", _number, "a Unix time in s"),
+                              ("speed", lambda v: _number(v) and v > 0, "a finite number > 0"),
+                              ("warm_up_budget_s", lambda v: v is None or _number(v) and v >= 0, "a number of seconds >= 0"),
+                              ("control", lambda v: v is None or isinstance(v, dict), "a table of ramp-level settings"),
+                              ("impairment", lambda v: v is None or isinstance(v, dict), "a table {uplink, downlink}"),
+                              ("record", lambda v: not v or isinstance(v, dict) and isinstance(v.get("path"), str)
+                               and isinstance(v.get("run_id"), str), "a table {path, run_id}")):
+        if key in conf and not ok(conf[key]):
+            raise UserError(f"--config {key}", expected, conf[key])
+    demand = conf.get("demand") or []
+    if not isinstance(demand, list):
+        raise UserError("--config demand", "a list of phases {t0, t1, q_main_per_lane, q_suggested}", demand)
+    for i, ph in enumerate(demand):
+        where = f"--config demand[{i}]"
+        if not isinstance(ph, dict) or set(ph) - set(DEMAND_KEYS) or not all(k in ph for k in DEMAND_KEYS[:3]):
+            raise UserError(where, "a table {t0, t1, q_main_per_lane, q_suggested (optional)}", ph)
+        for k in DEMAND_KEYS:
+            v = ph.get(k)
+            if not (_number(v) or k == "q_suggested" and v is None) or (k.startswith("q") and v is not None and v < 0):
+                raise UserError(f"{where}.{k}", "a finite number (>= 0 for a flow, in veh/s)", v)
+        if not ph["t0"] < ph["t1"]:
+            raise UserError(f"{where}.t1", f"a time after t0 ({ph['t0']:g} s)", ph["t1"])
+
+
 def _load_conf(args: argparse.Namespace) -> dict:
     conf: dict = {"site": args.site, "clock": "lockstep", "seed": 0}
+    sources = []  # (where, text, is TOML): the file, then --config-json over it
     if args.config:
         path = Path(args.config)
         if not path.is_file():
             raise UserError("--config", "an existing JSON or TOML file", str(path))
-        text = path.read_text()
         try:
-            if path.suffix == ".toml":
+            sources.append((str(path), path.read_text(encoding="utf-8"), path.suffix == ".toml"))
+        except UnicodeDecodeError:
+            raise UserError("--config", "a UTF-8 text file (JSON or TOML)", str(path)) from None
+    if args.config_json:
+        sources.append(("--config-json", args.config_json, False))
+    for where, text, is_toml in sources:
+        try:
+            if is_toml:
                 import tomllib
 
-                conf.update(tomllib.loads(text))
+                data = tomllib.loads(text)
             else:
-                conf.update(json.loads(text))
-        except (ValueError, json.JSONDecodeError) as exc:
-            raise UserError("--config", "valid JSON or TOML", f"{path}: {exc}") from None
-    if args.config_json:
-        conf.update(json.loads(args.config_json))
+                data = json.loads(text)
+        except ValueError as exc:
+            raise UserError("--config", "valid JSON or TOML", f"{where}: {exc}") from None
+        if not isinstance(data, dict):
+            raise UserError("--config", "a JSON object or TOML table of settings", data)
+        conf.update(data)
     if args.clock:
         conf["clock"] = args.clock
-    if conf["clock"] == "realtime":
+    if conf.get("clock") == "realtime":
         conf.setdefault("epoch", time.time())
+    check_conf(conf)
     keys.check_id(conf["site"], "site")
     return conf
 
@@ -566,7 +619,13 @@ def _cli(args: argparse.Namespace) -> int:
     conf = _load_conf(args)
     out = Path(args.out) if args.out else None
     if out:
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+            probe = out / ".ecoramp-write-test"
+            probe.write_text("")
+            probe.unlink()
+        except OSError as exc:
+            raise UserError("--out", "a directory that can be created and written", f"{out}: {exc.strerror}") from None
     mode = "router" if args.listen or not args.connect else "client"
     stop = threading.Event()
     stop_on_signals(stop, args.lifeline)

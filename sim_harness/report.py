@@ -330,8 +330,11 @@ def main(args: argparse.Namespace) -> int:
     if out.suffix != ".md" or out.is_dir():
         raise UserError("--out", "a path to a .md file", args.out)
     text = build_report(collect(args.run_dirs))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+    except OSError as exc:
+        raise UserError("--out", "a .md file that can be created and written", f"{out}: {exc.strerror}") from None
     print(text)
     print(f"written to {out}")
     return 0

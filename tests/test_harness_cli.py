@@ -156,3 +156,35 @@ def test_a_scenario_sumo_refuses_is_one_line(tmp_path, capsys):
                    str(tmp_path / f"o{i}"), "--no-record", "--no-progress"])
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 1 and len(err) == 1 and err[0].startswith("ecoramp: error: SUMO refused to start: "), err
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--cmd-timeout", "nan"], "--cmd-timeout"),
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--cmd-timeout", "0"], "(0, 60]"),  # was 0.3, silently
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--seed", "-3"], "--seed"),
+    (["rsu", "--config", "CONF:[1, 2]"], "a JSON object"),
+    (["rsu", "--config", 'CONF:{"seed": "x"}'], "--config seed"),
+    (["rsu", "--config", 'CONF:{"sede": 3}'], "--config sede"),
+    (["rsu", "--config", 'CONF:{"record": 5}'], "--config record"),
+    (["rsu", "--config", 'CONF:{"demand": [{"t0": 0}]}'], "--config demand[0]"),
+    (["rsu", "--config", 'CONF:{"clock": 5}'], "--config clock"),
+    (["rsu", "--out", "/proc/x"], "--out"),
+    (["report", "RUN", "--out", "/proc/x.md"], "--out"),
+])
+def test_process_commands_reject_bad_input_in_one_line(tmp_path, capsys, argv, needle):
+    """Checked before any session opens (the endpoints given are never dialled)."""
+    conf = tmp_path / "rsu.json"
+    args = []
+    for a in argv:
+        if a.startswith("CONF:"):
+            conf.write_text(a[5:])
+            a = str(conf)
+        elif a == "RUN":  # a real (short) run for the report to read
+            assert main(["run", "--scenario", "scenario1", "--strategy", "no_control", "--duration", "2", "--out",
+                         str(tmp_path / "run"), "--no-record", "--no-progress", "--quiet"]) == 0
+            capsys.readouterr()
+            a = str(tmp_path / "run")
+        args.append(a)
+    rc = main(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and err[0].startswith("ecoramp: error: ") and needle in err[0], err

@@ -25,6 +25,8 @@ from messages.errors import UserError
 from messages.impairment import ImpairmentSpec, LinkModel, link_models
 from messages.session import open_session
 
+CMD_TIMEOUT_MAX_S = 60.0  # s; the longest command validity the RSU accepts (rsu.process cmd_validity_s)
+
 DEFAULTS = {
     "site": keys.DEFAULT_SITE,
     "connect": None,
@@ -79,6 +81,11 @@ def _cli(args: argparse.Namespace) -> int:
         raise UserError("--connect", "the RSU router endpoint, e.g. tcp/127.0.0.1:PORT")
     if args.pool is None and not args.vid:
         raise UserError("--vid", "the vehicle id this agent drives")
+    t = conf["cmd_timeout_s"]
+    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= CMD_TIMEOUT_MAX_S):
+        raise UserError("--cmd-timeout", f"a number of seconds in (0, {CMD_TIMEOUT_MAX_S:g}]", t)
+    if isinstance(conf["seed"], bool) or not isinstance(conf["seed"], int) or not 0 <= conf["seed"] < 2**31:
+        raise UserError("--seed", "an integer 0 .. 2147483647", conf["seed"])
     keys.check_id(conf["site"], "site")
     if args.vid:
         keys.check_id(args.vid, "vid")
@@ -107,7 +114,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
         def start(vid: str) -> None:
             cfg = AgentConfig(
                 vid=vid,
-                cmd_timeout_s=conf["cmd_timeout_s"] or CMD_TIMEOUT_S,
+                cmd_timeout_s=CMD_TIMEOUT_S if conf["cmd_timeout_s"] is None else conf["cmd_timeout_s"],
                 fallback=bool(conf["fallback"]),
             )
             with lock:  # the driver takes the lock too: it cannot batch the agent before it is registered
