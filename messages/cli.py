@@ -12,8 +12,16 @@ from collections.abc import Callable
 from messages.errors import UserError
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with its errors on one line, like the project's own (no usage block before them);
+    the subcommands' parsers are of this class too (add_subparsers takes the parent's)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
+
+
 def standalone(name: str, register: Callable[[argparse._SubParsersAction], None], argv: list[str] | None) -> int:
-    parser = argparse.ArgumentParser(prog="ecoramp")
+    parser = OneLineParser(prog="ecoramp")
     register(parser.add_subparsers(dest="command"))
     args = parser.parse_args([name, *(sys.argv[1:] if argv is None else argv)])
     try:

@@ -52,7 +52,8 @@ def _one_line(exc: BaseException) -> str:
     # serde/json5 wrapper around the real message (which may hold escaped quotes), and its place
     inner = re.search(r'msg: "((?:[^"\\]|\\.)*)"(?:, location: Some\(Location \{ line: (\d+), column: (\d+))?', text)
     if inner:  # Rust's escapes: \n \t \r become spaces (one line), \" \\ the character
-        msg = re.sub(r"\\(.)", lambda m: " " if m.group(1) in "ntr" else m.group(1), inner.group(1))[:300]
+        msg = re.sub(r"\\(.)", lambda m: " " if m.group(1) in "ntr" else m.group(1), inner.group(1))
+        msg = re.sub(r" at /\S+?\.rs:\d+\.?", "", msg)[:300]  # Zenoh's own source location
         return msg + (f" (line {inner.group(2)}, column {inner.group(3)})" if inner.group(2) else "")
     return text.split(" at /")[0][:300]  # drop the Rust source location
 

@@ -10,6 +10,8 @@ import argparse
 import importlib
 import sys
 
+from messages.cli import OneLineParser
+
 # subcommand -> module that owns it (Fig. 2: wire, ramp level, vehicle level, world)
 SUBCOMMANDS = {
     "bus": "messages.tap",
@@ -23,7 +25,7 @@ SUBCOMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="ecoramp",
         description=(
             "Hierarchical eco-ramp merging (Zhao et al.) as a distributed V2X system: "

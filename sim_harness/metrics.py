@@ -54,6 +54,11 @@ def _fuel_rate_fn():
     return fn
 
 
+VEHICLE_COLUMNS = ("vid", "origin", "scheduled_depart_s", "depart_s", "arrival_s", "completed", "distance_m", "time_s",
+                   "mean_speed_mps", "fuel_eq8_ml", "fuel_sumo_mg", "stops", "min_gap_m", "v_i0_mps",
+                   "merge_crossing_s", "final_s")  # vehicles.csv
+
+
 @dataclass
 class QueueSample:
     t: float
@@ -336,7 +341,7 @@ class Metrics:
             t0 += ph.duration_s
         return rows
 
-    def vehicle_rows(self) -> list[dict]:
+    def vehicle_rows(self) -> list[dict]:  # (columns: VEHICLE_COLUMNS)
         """One row per vehicle that entered the network (vehicles.csv)."""
         rows = []
         for k in np.flatnonzero(~np.isnan(self.depart_t)):

@@ -30,7 +30,7 @@ import numpy as np
 from messages.errors import UserError
 
 from . import tomlw
-from .metrics import M_PER_MILE, Metrics
+from .metrics import M_PER_MILE, VEHICLE_COLUMNS, Metrics
 from .scenario import Scenario
 from .strategies import RunContext, load_strategy, resolve_options
 from .sumo import STEP_MIN_S, sumo_version
@@ -118,12 +118,14 @@ def demand_section(world: World, metrics: Metrics, t_end: float) -> dict[str, An
     }
 
 
-def _write_csv(path: Path, rows: list[dict]) -> None:
+TIMESERIES_COLUMNS = ("t", "ramp_queue_veh", "ramp_queue_m", "n_main", "n_ramp", "mean_speed_main_mps",
+                      "mean_speed_ramp_mps", "ramp_crossed")
+
+
+def _write_csv(path: Path, rows: list[dict], columns: tuple[str, ...]) -> None:
+    """The header always (a run stopped before its first row leaves a readable, empty table)."""
     with open(path, "w", newline="") as fh:
-        if not rows:
-            fh.write("")
-            return
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w = csv.DictWriter(fh, fieldnames=list(columns))
         w.writeheader()
         w.writerows(rows)
 
@@ -349,7 +351,7 @@ def run_scenario(
         if world_error is not None and world_error is not error:  # (trajectories.parquet may be incomplete)
             summary["run"]["world_close_error"] = repr(world_error)
         (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
-        _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows())
+        _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows(), VEHICLE_COLUMNS)
         _write_csv(out_dir / "timeseries.csv", [
             {"t": round(q.t, 3), "ramp_queue_veh": q.queue_veh, "ramp_queue_m": round(q.queue_m, 2),
              "n_main": q.n_main, "n_ramp": q.n_ramp,
@@ -357,7 +359,7 @@ def run_scenario(
              "mean_speed_ramp_mps": "" if math.isnan(q.mean_speed_ramp) else round(q.mean_speed_ramp, 3),
              "ramp_crossed": q.ramp_crossed}
             for q in metrics.samples
-        ])
+        ], TIMESERIES_COLUMNS)
     finally:
         for sig, handler in ((signal.SIGINT, old_int), (signal.SIGTERM, old_term)):
             if handler is not None:  # (None: installed outside Python, cannot be put back)

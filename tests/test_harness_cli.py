@@ -188,3 +188,26 @@ def test_process_commands_reject_bad_input_in_one_line(tmp_path, capsys, argv, n
     rc = main(args)
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and err[0].startswith("ecoramp: error: ") and needle in err[0], err
+
+
+def test_a_run_without_rows_leaves_csvs_with_their_header(tmp_path):
+    # 0.5 s: no vehicle has entered and no 1 s sample is due; the files were 0 bytes (pandas: EmptyDataError)
+    import pandas as pd
+
+    from sim_harness.metrics import VEHICLE_COLUMNS
+    from sim_harness.runner import TIMESERIES_COLUMNS
+
+    assert main(["run", "--scenario", "scenario1", "--strategy", "no_control", "--duration", "0.5", "--scale-phases",
+                 "--out", str(tmp_path), "--no-record", "--no-progress", "--quiet"]) == 0
+    for name, cols in (("vehicles.csv", VEHICLE_COLUMNS), ("timeseries.csv", TIMESERIES_COLUMNS)):
+        df = pd.read_csv(tmp_path / name)
+        assert list(df.columns) == list(cols) and len(df) == 0, name
+
+
+@pytest.mark.parametrize("argv", [["agent", "--seed", "x"], ["rsu", "--clock", "fast"], ["rsu", "--bogus"],
+                                  ["run", "--scenario"], ["warp"]])
+def test_argparse_errors_are_one_line_too(capsys, argv):
+    with pytest.raises(SystemExit) as ei:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert ei.value.code == 2 and len(err) == 1 and ": error: " in err[0] and "-h)" in err[0], err

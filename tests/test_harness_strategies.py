@@ -158,6 +158,7 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     # parsed by Zenoh, but no router could listen there: probed before the run directory is touched
     ("optimal_control", {"router_listen": "tcp/127.0.0.1:99999"}, "--opt router_listen", "can listen on"),
     ("optimal_control", {"router_listen": "tcp/192.0.2.1:FREE"}, "--opt router_listen", "can listen on"),
+    ("optimal_control", {"router_listen": "tcp/127.0.0.1:0"}, "--opt router_listen", "port 0"),  # binds; nobody can dial it
     ("optimal_control", {"zenoh_config": "LISTEN_FILE"}, "--opt zenoh_config", "can listen on"),
     # a pooled agent has no process of its own to kill or freeze
     ("optimal_control", {"placement": "pooled", "kill_agent_at": 20}, "--opt kill_agent_at", "placement=process"),
@@ -192,7 +193,7 @@ def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, st
 def _fails_untouched(tmp_path, strategy, opt, field, words):
     with pytest.raises(UserError) as exc:
         run_scenario(load_scenario("scenario1"), strategy, 1, tmp_path, duration_s=5.0, options=opt)
-    assert exc.value.field == field and words in exc.value.expected, str(exc.value)
+    assert exc.value.field == field and words in f"{exc.value.expected} {exc.value.got}", str(exc.value)
     assert (tmp_path / "summary.json").read_text() == "{\"previous\": true}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
 

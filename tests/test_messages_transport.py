@@ -452,3 +452,8 @@ def test_zenoh_error_text_is_one_line_with_its_place():
            'location: Some(Location { line: 3, column: 5 }) } at /root/.cargo/zenoh-config/src/lib.rs:1484.')
     assert _one_line(Exception(raw)) == 'unknown field `mdoe`, expected one of `mode`, "id" (line 3, column 5)'
     assert _one_line(Exception("no route at /root/.cargo/x.rs:9")) == "no route"
+    # a bad endpoint: the source location sits inside the message itself
+    raw = ('JSON error: Message { msg: "Endpoints must be of the form <protocol>/<address>: banana at '
+           '/root/.cargo/git/checkouts/zenoh-9c5/cc8/commons/zenoh-protocol/src/core/endpoint.rs:615.", '
+           'location: Some(Location { line: 1, column: 1 }) }')
+    assert _one_line(Exception(raw)) == "Endpoints must be of the form <protocol>/<address>: banana (line 1, column 1)"
