@@ -19,9 +19,11 @@ Figures:
 - BSM-to-command loop latency, measured OUTSIDE the system by an observer process (a separate
   Zenoh client of the same router) that subscribes to `ecoramp/<site>/v2x/bsm/*` and `.../v2x/cmd/*`
   and stamps every arrival with CLOCK_MONOTONIC. For each command:
-      loop = arrival(cmd) - arrival(the newest BSM of cmd.vid that arrived before it)
-  (the realtime RSU decides once per BSM period, once the period's BSMs are in, and dates its
-  commands by its own clock). Also reported:
+      loop = arrival(cmd) - arrival(cmd.vid's BSM of the period the RSU decided)
+  The realtime RSU decides once per BSM period, once the period's BSMs are in, and dates its
+  commands by its own clock then: the period decided is the newest one no later than the
+  command's date of which a BSM had arrived before the command. A command whose vehicle's BSM of
+  that period was not in (the 20 ms wait ran out; a lost BSM) is counted as unmatched. Also reported:
       reaction = arrival(cmd) - arrival(last BSM of that period, any vehicle): the RSU's own part
                  (it decides once the period's BSMs are in, or 20 ms after the first);
       send_to_cmd = arrival(cmd) - bsm.wall_time (the agent's clock at send; same host): two hops
@@ -82,6 +84,8 @@ RSS_PERIOD_S = 0.5  # s between /proc scans
 CONNECT_TIMEOUT_S = 120.0  # s a helper keeps trying to reach the run's router
 TRAJ_COLUMNS = ("step", "vid", "x", "y", "speed", "accel", "mode")
 FEEDER_STARTUP_S = 5.0  # s from launching the feeders to their first period (imports, session)
+RIG_START_SLACK_S = 30.0  # s from launching the rig's RSU to its (and the feeders') first period
+CLOCK_EPS_S = 0.005  # s; clock reading differences between the RSU and the agents (same host)
 RIG_WARMUP_S = 5.0  # s of replay left out of the rig's statistics (the RSU's table fills, groups form)
 KB = 1024.0  # bytes
 MB = 1024.0 * 1024.0  # bytes
@@ -613,14 +617,18 @@ def rig_run(a: argparse.Namespace, tmp: Path, traj: Path, window: tuple[float, f
         rsu = None
         feeders: list[Helper] = []
         try:
-            # the realtime RSU decides on the BSMs' sim times, not on its own clock; its epoch is nominal
-            conf["epoch"] = time.time() + FEEDER_STARTUP_S - t0
+            # the realtime RSU decides on its own clock: the feeders' sim time t0 must be its t0 too,
+            # however long it takes to come up (imports, compiled loops, gain-cache warm-up)
+            start = time.time() + RIG_START_SLACK_S
+            conf["epoch"] = start - t0
             rsu = subprocess.Popen([sys.executable, "-m", "rsu.process", "--connect", ep, "--config-json", json.dumps(conf),
                                     "--out", str(out), "--lifeline"], stdin=subprocess.PIPE, stdout=log, stderr=log,
                                    env=env, cwd=ROOT)
             if not up.wait(60.0):
                 raise RuntimeError(f"the RSU did not come up; see {out / 'rsu.log'}")
-            start = time.time() + FEEDER_STARTUP_S
+            if time.time() > start - FEEDER_STARTUP_S:
+                raise RuntimeError(f"the RSU took more than {RIG_START_SLACK_S - FEEDER_STARTUP_S:g} s to come up; "
+                                   "raise RIG_START_SLACK_S")
             feeders = [Helper("feeder", ep, tmp, data=f, start=start) for f in data]
             results = [f.finish(timeout=t1 - t0 + 120.0) for f in feeders]
         finally:
@@ -668,18 +676,18 @@ def loop_latency(obs: dict, ping: dict | None, window: tuple[float, float]) -> d
     round trips are taken over the same stretch of wall time (first to last BSM send in the window)."""
     t0, t1 = window
     wall = [w for _v, st, _t, _a, w, _n in obs["bsms"] if t0 <= st < t1]
-    by_vid: dict[str, list[tuple[int, float, float]]] = {}  # vid -> [(arrival ns, sim time, sent wall s)]
-    per_period: dict[float, list[int]] = {}
+    bsm: dict[tuple[str, float], tuple[int, float]] = {}  # (vid, sim time) -> (arrival ns, sent wall s)
+    arrived: dict[float, list[int]] = {}  # sim time -> arrival ns of that period's BSMs
     sizes = []
     for vid, st, t, _w, sent_w, n in obs["bsms"]:
-        by_vid.setdefault(vid, []).append((t, st, sent_w))
+        bsm[(vid, st)] = (t, sent_w)  # newest arrival wins (there is one per vehicle and period)
+        arrived.setdefault(st, []).append(t)
         if t0 <= st < t1:
-            per_period.setdefault(st, []).append(t)
             sizes.append(n)
-    for rows in by_vid.values():
-        rows.sort()
-    arrivals = {vid: [r[0] for r in rows] for vid, rows in by_vid.items()}
-    last = {st: max(ts) for st, ts in per_period.items()}
+    periods = sorted(arrived)
+    first = {st: min(ts) for st, ts in arrived.items()}
+    last = {st: max(ts) for st, ts in arrived.items()}
+    per_period = {st: arrived[st] for st in periods if t0 <= st < t1}
     loop, react, send = [], [], []
     unmatched = 0
     modes: dict[str, int] = {}
@@ -687,15 +695,19 @@ def loop_latency(obs: dict, ping: dict | None, window: tuple[float, float]) -> d
         if not t0 <= issued < t1:
             continue
         modes[mode] = modes.get(mode, 0) + 1
-        i = bisect.bisect_left(arrivals.get(vid, []), t) - 1  # the newest BSM of vid in before the command
-        if i < 0:
+        # the period decided: the newest one the RSU could have seen when it decided (sim time <= the
+        # command's date, the RSU's clock then) and of which a BSM was in before the command
+        i = bisect.bisect_right(periods, issued + CLOCK_EPS_S) - 1
+        while i >= 0 and first[periods[i]] >= t:
+            i -= 1
+        b = bsm.get((vid, periods[i])) if i >= 0 else None
+        if b is None or b[0] >= t:  # this vehicle's BSM of that period was not in: the RSU used an older one
             unmatched += 1
             continue
-        tb, st, sent_w = by_vid[vid][i]
-        loop.append((t - tb) / 1e6)
-        if st in last:
-            react.append((t - last[st]) / 1e6)
-        send.append((w - sent_w) * 1e3)
+        st = periods[i]
+        loop.append((t - b[0]) / 1e6)
+        react.append((t - last[st]) / 1e6)
+        send.append((w - b[1]) * 1e3)
     agents = [len(v) for v in per_period.values()]
     out = {
         "window_sim_s": [t0, t1],

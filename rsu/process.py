@@ -9,7 +9,8 @@ Lockstep (the harness drives it): on Tick(decide, expect) it waits until each ex
 physically arrived, delivers what the uplink model says is due at t_k, decides, publishes, and
 then sends the step's Tick(act, expect={vid: command seq}) on clock/tick/act itself: the agents act
 on it, and the harness learns from it that the RSU has answered (one hop less than a relay).
-Realtime: the same decision runs on its own timer, every `dt` of the wall-paced clock.
+Realtime: the same decision runs once per BSM period, as soon as the period's BSMs are in (or
+BATCH_WAIT_S after the first), at the RSU's own wall-paced clock time.
 """
 
 from __future__ import annotations
@@ -576,8 +577,8 @@ def check_conf(conf: dict) -> None:
             v = ph.get(k)
             if not (_number(v) or k == "q_suggested" and v is None) or (k.startswith("q") and v is not None and v < 0):
                 raise UserError(f"{where}.{k}", "a finite number (>= 0 for a flow, in veh/s)", v)
-        if not ph["t0"] < ph["t1"]:
-            raise UserError(f"{where}.t1", f"a time after t0 ({ph['t0']:g} s)", ph["t1"])
+        if not ph["t0"] <= ph["t1"]:
+            raise UserError(f"{where}.t1", f"a time no earlier than t0 ({ph['t0']:g} s)", ph["t1"])
 
 
 def _load_conf(args: argparse.Namespace) -> dict:

@@ -136,10 +136,10 @@ def check_control_options(o: dict) -> None:
         except UserError as exc:
             key = "zenoh_config" if exc.field.startswith("zenoh_config") else "router_listen"
             raise UserError(f"--opt {key}", exc.expected, exc.got) from None
-        for ep in configured_endpoints(cfg, "listen"):  # a probe bind: the router could not listen there
-            # port 0 binds (the OS picks one), but the RSU and the agents would be told to dial port 0
-            why = "port 0: the RSU and the agents must be given the port" if re.search(r":0(?:[?#].*)?$", ep) \
-                else unbindable(ep)
+        for n, ep in enumerate(configured_endpoints(cfg, "listen")):  # a probe bind: could the router listen there?
+            # port 0 binds (the OS picks one), but the RSU and the agents are told the first endpoint as written
+            why = "port 0: the RSU and the agents must be given the port" \
+                if n == 0 and re.search(r":0+(?:[?#].*)?$", ep) else unbindable(ep)
             if why is not None:
                 raise UserError(f"--opt {key}", "an endpoint the site router can listen on here, like "
                                 "tcp/127.0.0.1:PORT", f"{ep} ({why})")

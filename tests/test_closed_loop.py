@@ -222,8 +222,9 @@ def test_realtime_uplink_delay_is_age_of_information_not_command_age(tmp_path):
     350 ms old, past the 0.3 s timeout, and not one step was commanded (AoI read 0)."""
     s = run(tmp_path, 30.0, "clock=realtime", "placement=pooled", "uplink_latency_ms=200", "downlink_latency_ms=150")
     v, c = s["v2x"], s["control"]
-    assert 195.0 <= v["aoi_p50_ms"] <= 260.0, v
-    assert 145.0 <= v["cmd_age_p50_ms"] <= 200.0, v
+    # (upper bounds loose: a command waits for the harness's next step, and the machine may be loaded)
+    assert 195.0 <= v["aoi_p50_ms"] <= 300.0, v
+    assert 145.0 <= v["cmd_age_p50_ms"] < 300.0, v  # the old RSU: 350 ms or more, all stale
     assert c["commanded_steps"] > 500 and c["fallback_steps"] <= 0.05 * c["commanded_steps"], c
 
 

@@ -430,7 +430,7 @@ def test_lockstep_agent_holds_a_delayed_command_until_its_sim_time(wire, tmp_pat
 
 @pytest.mark.timeout(120)
 def test_realtime_rsu_refuses_a_bsm_dated_in_the_future_and_keeps_deciding(wire, tmp_path):
-    """Realtime: the RSU decides each period at its newest BSM's time. A BSM dated 9e6 s (a forgery,
+    """Realtime: the RSU decides once per BSM period, the newest one in. A BSM dated 9e6 s (a forgery,
     a broken clock) once moved that period for good, and the RSU never decided again."""
     out, log = tmp_path / "rsu", tmp_path / "rsu.log"
     epoch = time.time()
