@@ -548,7 +548,7 @@ def _number(v) -> bool:
 
 def check_conf(conf: dict) -> None:
     """The RSU's configuration: known keys of the right types (UserError names the key). The
-    control and impairment tables are checked where they are built (ControlConfig, ImpairmentSpec)."""
+    impairment table is checked where it is built (ImpairmentSpec)."""
     for key in conf:
         if key not in CONF_KEYS:
             raise UserError(f"--config {key}", f"one of {', '.join(CONF_KEYS)}", key)
@@ -566,6 +566,10 @@ def check_conf(conf: dict) -> None:
                                and isinstance(v.get("run_id"), str), "a table {path, run_id}")):
         if key in conf and not ok(conf[key]):
             raise UserError(f"--config {key}", expected, conf[key])
+    try:  # (RsuCore builds it again; here its errors get the key's place in the config)
+        ControlConfig.from_dict(conf.get("control") or {})
+    except UserError as exc:
+        raise UserError(f"--config control.{exc.field}", exc.expected, exc.got) from None
     demand = conf.get("demand") or []
     if not isinstance(demand, list):
         raise UserError("--config demand", "a list of phases {t0, t1, q_main_per_lane, q_suggested}", demand)

@@ -168,6 +168,7 @@ def test_a_scenario_sumo_refuses_is_one_line(tmp_path, capsys):
     (["rsu", "--config", 'CONF:{"record": 5}'], "--config record"),
     (["rsu", "--config", 'CONF:{"demand": [{"t0": 0}]}'], "--config demand[0]"),
     (["rsu", "--config", 'CONF:{"clock": 5}'], "--config clock"),
+    (["rsu", "--config", 'CONF:{"control": {"zones": {"trigger_s": "a"}}}'], "--config control.zones.trigger_s"),
     (["rsu", "--out", "/proc/x"], "--out"),
     (["report", "RUN", "--out", "/proc/x.md"], "--out"),
 ])
