@@ -700,11 +700,11 @@ def loop_latency(obs: dict, ping: dict | None, window: tuple[float, float]) -> d
         i = bisect.bisect_right(periods, issued + CLOCK_EPS_S) - 1
         while i >= 0 and first[periods[i]] >= t:
             i -= 1
-        b = bsm.get((vid, periods[i])) if i >= 0 else None
+        st = periods[i] if i >= 0 else None
+        b = bsm.get((vid, st))
         if b is None or b[0] >= t:  # this vehicle's BSM of that period was not in: the RSU used an older one
             unmatched += 1
             continue
-        st = periods[i]
         loop.append((t - b[0]) / 1e6)
         react.append((t - last[st]) / 1e6)
         send.append((w - b[1]) * 1e3)

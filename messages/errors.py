@@ -21,6 +21,24 @@ class UserError(ValueError):
         super().__init__(msg)
 
 
+SEED_MAX = 2**31 - 1  # the largest run seed (SUMO takes a signed 32-bit one)
+
+
+def check_seed(field: str, seed: object) -> int:
+    """A run seed: an integer 0 .. SEED_MAX (UserError naming `field` otherwise)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise UserError(field, f"an integer 0 .. {SEED_MAX}", seed)
+    return seed
+
+
+def read_utf8(path, field: str, what: str) -> str:
+    """The text of a configuration file; a file that is not UTF-8 is a UserError naming `field`."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise UserError(field, f"a UTF-8 text file ({what})", f"byte {exc.object[exc.start]:#04x} at offset {exc.start}") from None
+
+
 class RunFailure(RuntimeError):
     """A process of the run failed; the message names it and its log."""
 

@@ -52,6 +52,7 @@ EXPECT_MAX = 1024  # entries of Tick.expect (one per sender); keeps a full Tick 
 FUEL_MAX_ML = 1.0e6  # mL
 HORIZON_MAX = 3600.0  # s
 DT_MAX = 60.0  # s
+CMD_VALIDITY_MAX_S = 60.0  # s; the longest command validity (valid_until - issued_at) a site may use
 L_MAIN_MAX = 1.0e5  # m
 
 EDGE_PATTERN = r"\A[^\x00-\x1f\x7f]*\Z"

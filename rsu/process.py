@@ -35,9 +35,9 @@ import zenoh
 from messages import keys
 from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
-from messages.errors import UserError
+from messages.errors import UserError, check_seed, read_utf8
 from messages.impairment import ImpairmentSpec, link_models
-from messages.schema import CANDIDATES_MAX, AccelCommand, Bsm, CandidateScore, GroupAnnounce, PlanAnnounce, Tick
+from messages.schema import CANDIDATES_MAX, CMD_VALIDITY_MAX_S, AccelCommand, Bsm, CandidateScore, GroupAnnounce, PlanAnnounce, Tick
 from messages.session import open_session
 from messages.transport import ImpairedSubscriber, Publisher, PublisherPool, Subscriber
 from rsu import _kernels as kernels
@@ -83,8 +83,8 @@ class RsuCore:
         self.stats = {"cmd_sent": 0, "release_sent": 0}
         # the site's command validity (valid_until - issued_at); the harness sets it to the agents' timeout
         self.cmd_validity_s = conf.get("cmd_validity_s", CMD_VALIDITY_S)
-        if not (isinstance(self.cmd_validity_s, (int, float)) and 0 < self.cmd_validity_s <= 60):
-            raise UserError("cmd_validity_s", "a number of seconds in (0, 60]", self.cmd_validity_s)
+        if not (isinstance(self.cmd_validity_s, (int, float)) and 0 < self.cmd_validity_s <= CMD_VALIDITY_MAX_S):
+            raise UserError("cmd_validity_s", f"a number of seconds in (0, {CMD_VALIDITY_MAX_S:g}]", self.cmd_validity_s)
         self._release_until: dict[str, float] = {}  # vid -> sim time its release stops being repeated
         self.compute_s: list[float] = []  # wall s per decide (telemetry: nothing decides on it)
         self._cmd_seq: dict[str, int] = {}
@@ -554,9 +554,7 @@ def check_conf(conf: dict) -> None:
             raise UserError(f"--config {key}", f"one of {', '.join(CONF_KEYS)}", key)
     if conf.get("clock") not in ("lockstep", "realtime"):
         raise UserError("--config clock", "lockstep or realtime", conf.get("clock"))
-    seed = conf.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**31:
-        raise UserError("--config seed", "an integer 0 .. 2147483647", seed)
+    check_seed("--config seed", conf.get("seed", 0))
     for key, ok, expected in (("epoch", _number, "a Unix time in s"),
                               ("speed", lambda v: _number(v) and v > 0, "a finite number > 0"),
                               ("warm_up_budget_s", lambda v: v is None or _number(v) and v >= 0, "a number of seconds >= 0"),
@@ -592,10 +590,7 @@ def _load_conf(args: argparse.Namespace) -> dict:
         path = Path(args.config)
         if not path.is_file():
             raise UserError("--config", "an existing JSON or TOML file", str(path))
-        try:
-            sources.append((str(path), path.read_text(encoding="utf-8"), path.suffix == ".toml"))
-        except UnicodeDecodeError:
-            raise UserError("--config", "a UTF-8 text file (JSON or TOML)", str(path)) from None
+        sources.append((str(path), read_utf8(path, "--config", "JSON or TOML"), path.suffix == ".toml"))
     if args.config_json:
         sources.append(("--config-json", args.config_json, False))
     for where, text, is_toml in sources:

@@ -57,6 +57,8 @@ def _fuel_rate_fn():
 VEHICLE_COLUMNS = ("vid", "origin", "scheduled_depart_s", "depart_s", "arrival_s", "completed", "distance_m", "time_s",
                    "mean_speed_mps", "fuel_eq8_ml", "fuel_sumo_mg", "stops", "min_gap_m", "v_i0_mps",
                    "merge_crossing_s", "final_s")  # vehicles.csv
+TIMESERIES_COLUMNS = ("t", "ramp_queue_veh", "ramp_queue_m", "n_main", "n_ramp", "mean_speed_main_mps",
+                      "mean_speed_ramp_mps", "ramp_crossed")  # timeseries.csv
 
 
 @dataclass
@@ -340,6 +342,15 @@ class Metrics:
                          "achieved_ratio": achieved / target if target > 0 else None})
             t0 += ph.duration_s
         return rows
+
+    def timeseries_rows(self) -> list[dict]:
+        """One row per 1 s sample (timeseries.csv, columns TIMESERIES_COLUMNS)."""
+        return [{"t": round(q.t, 3), "ramp_queue_veh": q.queue_veh, "ramp_queue_m": round(q.queue_m, 2),
+                 "n_main": q.n_main, "n_ramp": q.n_ramp,
+                 "mean_speed_main_mps": "" if math.isnan(q.mean_speed_main) else round(q.mean_speed_main, 3),
+                 "mean_speed_ramp_mps": "" if math.isnan(q.mean_speed_ramp) else round(q.mean_speed_ramp, 3),
+                 "ramp_crossed": q.ramp_crossed}
+                for q in self.samples]
 
     def vehicle_rows(self) -> list[dict]:  # (columns: VEHICLE_COLUMNS)
         """One row per vehicle that entered the network (vehicles.csv)."""

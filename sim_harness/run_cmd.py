@@ -18,7 +18,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from messages.errors import UserError
+from messages.errors import SEED_MAX, UserError
 
 from .scenario import BUILTIN, load_scenario
 from .strategies import STRATEGIES, add_strategy_arguments
@@ -93,8 +93,8 @@ def main(args: argparse.Namespace) -> int:
         seed = int(args.seed)
     except ValueError:
         seed = -1
-    if not 0 <= seed < 2**31:
-        raise UserError("--seed", "an integer 0 .. 2147483647", args.seed)
+    if not 0 <= seed <= SEED_MAX:
+        raise UserError("--seed", f"an integer 0 .. {SEED_MAX}", args.seed)
     step = _float("--step", args.step, lo=STEP_MIN_S, hi=1.0, strict=False)
     duration = scenario.total_s
     if args.duration is not None:

@@ -30,7 +30,7 @@ import numpy as np
 from messages.errors import UserError
 
 from . import tomlw
-from .metrics import M_PER_MILE, VEHICLE_COLUMNS, Metrics
+from .metrics import M_PER_MILE, TIMESERIES_COLUMNS, VEHICLE_COLUMNS, Metrics
 from .scenario import Scenario
 from .strategies import RunContext, load_strategy, resolve_options
 from .sumo import STEP_MIN_S, sumo_version
@@ -116,10 +116,6 @@ def demand_section(world: World, metrics: Metrics, t_end: float) -> dict[str, An
         "latent_delay_h": latent / 3600.0,
         "note": "insertion waits (SUMO delays an unsafe insertion) are not part of VHT; latent_delay_h sums them",
     }
-
-
-TIMESERIES_COLUMNS = ("t", "ramp_queue_veh", "ramp_queue_m", "n_main", "n_ramp", "mean_speed_main_mps",
-                      "mean_speed_ramp_mps", "ramp_crossed")
 
 
 def _write_csv(path: Path, rows: list[dict], columns: tuple[str, ...]) -> None:
@@ -352,14 +348,7 @@ def run_scenario(
             summary["run"]["world_close_error"] = repr(world_error)
         (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
         _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows(), VEHICLE_COLUMNS)
-        _write_csv(out_dir / "timeseries.csv", [
-            {"t": round(q.t, 3), "ramp_queue_veh": q.queue_veh, "ramp_queue_m": round(q.queue_m, 2),
-             "n_main": q.n_main, "n_ramp": q.n_ramp,
-             "mean_speed_main_mps": "" if math.isnan(q.mean_speed_main) else round(q.mean_speed_main, 3),
-             "mean_speed_ramp_mps": "" if math.isnan(q.mean_speed_ramp) else round(q.mean_speed_ramp, 3),
-             "ramp_crossed": q.ramp_crossed}
-            for q in metrics.samples
-        ], TIMESERIES_COLUMNS)
+        _write_csv(out_dir / "timeseries.csv", metrics.timeseries_rows(), TIMESERIES_COLUMNS)
     finally:
         for sig, handler in ((signal.SIGINT, old_int), (signal.SIGTERM, old_term)):
             if handler is not None:  # (None: installed outside Python, cannot be put back)

@@ -17,7 +17,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from messages.errors import UserError
+from messages.errors import UserError, read_utf8
 from messages.j2735 import LENGTH_MAX, WIDTH_MAX
 
 from .network import NetworkParams
@@ -377,11 +377,7 @@ def load_scenario(spec: str | Path, field_name: str = "--scenario") -> Scenario:
         path = Path(spec_s)
         if path.suffix != ".toml" or not path.is_file():
             raise UserError(field_name, f"{' or '.join(BUILTIN)} or a path to an existing .toml file", spec_s)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except UnicodeDecodeError as exc:
-            raise UserError(f"{field_name} {spec_s}", "a UTF-8 text file (TOML)",
-                            f"byte {exc.object[exc.start]:#04x} at offset {exc.start}") from None
+        text = read_utf8(path, f"{field_name} {spec_s}", "TOML")
         source = str(path)
         default_name = path.stem
     try:

@@ -87,9 +87,19 @@ class Strategy:
         return {}
 
 
-def _convert(key: str, kind: type, raw: Any) -> Any:
+_TOML_KINDS = {bool: "a boolean (true or false, unquoted)", int: "an integer", float: "a number", str: "a string"}
+
+
+def convert_option(key: str, kind: type, raw: Any, typed: bool = False) -> Any:
+    """An option value of type `kind`. From `--opt KEY=VALUE` (typed=False) text is parsed and a
+    literal taken back as text for a str option; from a typed source (a study's TOML, typed=True)
+    the value must already be of the kind: `fallback = "false"` is a string, not a boolean."""
     if isinstance(raw, kind) and not (kind in (int, float) and isinstance(raw, bool)):
         return raw
+    if typed:
+        if kind is float and isinstance(raw, int) and not isinstance(raw, bool):
+            return float(raw)
+        raise UserError(f"--opt {key}", _TOML_KINDS.get(kind, f"a {kind.__name__}"), raw)
     if kind is str and isinstance(raw, (bool, int, float)):  # --opt pool_cmd=false was read as a TOML literal
         return str(raw).lower() if isinstance(raw, bool) else str(raw)
     if isinstance(raw, str):
@@ -119,7 +129,7 @@ def resolve_options(cls: type, name: str, raw: dict[str, Any]) -> dict[str, Any]
         if key not in table:
             valid = ", ".join(sorted(table)) or "none"
             raise UserError(f"--opt {key}", f"an option of strategy {name} ({valid})", key)
-        out[key] = _convert(key, table[key][0], value)
+        out[key] = convert_option(key, table[key][0], value)
     cls.check_options(out)
     return out
 

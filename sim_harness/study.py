@@ -67,8 +67,9 @@ from typing import Any
 
 import numpy as np
 
-from messages.errors import UserError
+from messages.errors import SEED_MAX, UserError, read_utf8
 from messages.impairment import JITTER_DISTS, LOSS_MODELS
+from messages.schema import CMD_VALIDITY_MAX_S
 
 from .sumo import STEP_MIN_S
 
@@ -105,7 +106,7 @@ _VALUE_RULES: dict[str, tuple[str, Any, str]] = {
     "burst_len": ("num", lambda v: v >= 1, "a list of numbers >= 1"),
     "jitter_dist": ("str", lambda v: v in JITTER_DISTS, "a list of " + ", ".join(repr(x) for x in JITTER_DISTS)),
     "loss": ("str", lambda v: v in LOSS_MODELS, "a list of " + ", ".join(repr(x) for x in LOSS_MODELS)),
-    "cmd_timeout_s": ("num", lambda v: 0 < v <= 60, "a list of numbers in (0, 60]"),
+    "cmd_timeout_s": ("num", lambda v: 0 < v <= CMD_VALIDITY_MAX_S, f"a list of numbers in (0, {CMD_VALIDITY_MAX_S:g}]"),
     "fallback": ("bool", lambda v: True, "a list of booleans (true, false)"),
     "policy": ("str", lambda v: v in POLICIES, "a list of " + ", ".join(repr(x) for x in POLICIES)),
 }
@@ -307,8 +308,8 @@ def parse_study(text: str, path: Path) -> Study:
         duration = scenarios[0].total_s
     seeds = st.get("seeds")
     if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**31 for s in seeds)):
-        raise UserError("study.seeds", "a non-empty list of integers 0 .. 2147483647", seeds)
+            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= SEED_MAX for s in seeds)):
+        raise UserError("study.seeds", f"a non-empty list of integers 0 .. {SEED_MAX}", seeds)
     if len(set(seeds)) != len(seeds):
         raise UserError("study.seeds", "a list without repeats", seeds)
     strategies = st.get("strategies")
@@ -343,7 +344,7 @@ def parse_study(text: str, path: Path) -> Study:
 
 
 def _parse_options(raw: Any, impaired: list[str]) -> tuple[dict[str, Any], dict[str, str]]:
-    from .strategies import load_strategy  # noqa: PLC0415
+    from .strategies import convert_option, load_strategy  # noqa: PLC0415
 
     if not isinstance(raw, dict):
         raise UserError("options", "a table of strategy options", raw)
@@ -363,27 +364,14 @@ def _parse_options(raw: Any, impaired: list[str]) -> tuple[dict[str, Any], dict[
                             f"({', '.join(sorted(set(kinds) | set(LINK_KEYS)))})", key)
         if isinstance(value, (dict, list)):
             raise UserError(f"options.{key}", "a single value (sweep lists go in [sweep])", value)
-        _check_toml_type(f"options.{key}", kinds[targets[0]], value)
+        try:  # typed TOML (the string forms are for `ecoramp run --opt` only)
+            convert_option(key, kinds[targets[0]], value, typed=True)
+        except UserError as exc:
+            raise UserError(f"options.{key}", exc.expected, exc.got) from None
         for t in targets:
             out[t] = value
             where[t] = f"options.{key}"
     return out, where
-
-
-_TOML_KINDS = {bool: "a boolean (true or false, unquoted)", int: "an integer", float: "a number", str: "a string"}
-
-
-def _check_toml_type(where: str, kind: type, value: Any) -> None:
-    """A study file is typed TOML: `fallback = "false"` is a string, not the boolean the option
-    takes (the string form is only for `ecoramp run --opt KEY=VALUE`)."""
-    if isinstance(value, bool):
-        ok = kind is bool
-    elif isinstance(value, int):
-        ok = kind in (int, float)
-    else:
-        ok = isinstance(value, float) and kind is float or isinstance(value, str) and kind is str
-    if not ok:
-        raise UserError(where, _TOML_KINDS.get(kind, f"a {kind.__name__}"), value)
 
 
 def _parse_grids(raw: Any) -> list[Grid]:
@@ -423,11 +411,7 @@ def load_study(path: str | Path) -> Study:
     p = Path(path)
     if p.suffix != ".toml" or not p.is_file():
         raise UserError("STUDY", "a path to an existing .toml study file", str(path))
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise UserError(str(p), "a UTF-8 text file (TOML)", f"byte {exc.object[exc.start]:#04x} at offset {exc.start}") from None
-    return parse_study(text, p)
+    return parse_study(read_utf8(p, str(p), "TOML"), p)
 
 
 # ============================================================================ plan

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from gap_min_oracle import gap_min_episodes
 
 pytestmark = pytest.mark.e2e
 
@@ -77,25 +78,11 @@ def test_ideal_run_has_no_collision_and_bounded_commands(ideal):
     assert cmd["cmd_accel"].max() <= 2.499 + 1e-9 and cmd["cmd_accel"].min() >= -2.987 - 1e-9
 
 
-def _controlled_gap_episodes(traj) -> tuple[int, int]:
-    """Oracle from the truth file alone: (violation episodes, episodes inherited at control start) of
-    Gap_min = 2 s x v_i0 on commanded followers; v_i0 = speed at the first commanded step of a
-    control episode; the gap is SUMO's bumper-to-bumper gap to the same-lane leader."""
-    c = traj[traj["mode"] == "commanded"].sort_values(["vid", "step"]).copy()
-    c["episode"] = c.groupby("vid")["step"].diff().ne(1).cumsum()
-    c["v0"] = c.groupby("episode")["speed"].transform("first")
-    c["bad"] = (c["leader_gap"] >= 0) & (c["leader_gap"] < 2.0 * c["v0"])
-    prev = c.groupby("episode")["bad"].shift(fill_value=False)
-    first = c["episode"].ne(c["episode"].shift())
-    start = c["bad"] & ~prev
-    return int((start & ~first).sum()), int((start & first).sum())
-
-
 def test_ideal_run_keeps_gap_min_on_controlled_vehicles(ideal):
     out, s = ideal
     # the paper's hard constraint, where it imposes it: on vehicles under RSU control (metrics.py)
     assert s["safety"]["gap_violations_controlled"] == 0
-    assert _controlled_gap_episodes(pq.read_table(out / "trajectories.parquet").to_pandas()) == (0, 0)
+    assert gap_min_episodes(pq.read_table(out / "trajectories.parquet").to_pandas()) == (0, 0)
 
 
 def test_ramp_vehicles_merge_where_the_plan_put_them(tmp_path):
@@ -113,7 +100,7 @@ def test_ramp_vehicles_merge_where_the_plan_put_them(tmp_path):
     assert s["safety"]["collisions"] == 0 and s["safety"]["gap_violations_controlled"] == 0
     assert s["safety"]["sumo_warnings"]["emergency_stop"] == 0
     traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
-    assert _controlled_gap_episodes(traj) == (0, 0)
+    assert gap_min_episodes(traj) == (0, 0)
     acc = traj[(traj["edge"] == "main_acc") & (traj["lane"] == 0)]
     assert not acc.empty and acc["s"].max() < sc.network.accel_lane_m - 5.0
     ramp_out = traj[(traj["origin"] == "ramp") & (traj["edge"] == "main_down")]["vid"].nunique()
@@ -391,7 +378,7 @@ def test_full_scenario1_is_safe_and_inflow_follows_q_suggested(tmp_path):
     s = run_scenario(load_scenario("scenario1"), "optimal_control_inproc", 3, tmp_path, progress=False)
     assert s["safety"]["collisions"] == 0
     assert s["safety"]["gap_violations_controlled"] == 0
-    assert _controlled_gap_episodes(pq.read_table(tmp_path / "trajectories.parquet").to_pandas())[0] == 0
+    assert gap_min_episodes(pq.read_table(tmp_path / "trajectories.parquet").to_pandas())[0] == 0
     for ph in s["ramp"]["inflow_by_phase"]:
         assert 0.85 <= ph["achieved_ratio"] <= 1.15, ph
 

@@ -195,8 +195,7 @@ def test_a_run_without_rows_leaves_csvs_with_their_header(tmp_path):
     # 0.5 s: no vehicle has entered and no 1 s sample is due; the files were 0 bytes (pandas: EmptyDataError)
     import pandas as pd
 
-    from sim_harness.metrics import VEHICLE_COLUMNS
-    from sim_harness.runner import TIMESERIES_COLUMNS
+    from sim_harness.metrics import TIMESERIES_COLUMNS, VEHICLE_COLUMNS
 
     assert main(["run", "--scenario", "scenario1", "--strategy", "no_control", "--duration", "0.5", "--scale-phases",
                  "--out", str(tmp_path), "--no-record", "--no-progress", "--quiet"]) == 0

@@ -7,6 +7,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from gap_min_oracle import gap_min_masks
 
 from rsu import fuel as fuel_mod
 from sim_harness.runner import run_scenario
@@ -121,14 +122,10 @@ def test_inflow_by_phase_counts_merges_and_the_meter_keeps_its_rate(tmp_path):
         assert abs(n - r["q_suggested_veh_h"] * 600.0 / 3600.0) <= 2
 
 
-def _controlled_gap_oracle(t, modes: tuple[str, ...], k: float) -> tuple[float, int, "pd.Series", "pd.Series"]:
-    """Gap_min under control recomputed from the truth file: control spans = consecutive steps in
-    `modes`, v_i0 = speed at a span's first step; (seconds below, inherited, violation mask, span start)."""
-    ctl = t["mode"].isin(modes)
-    began = ctl & ~ctl.groupby(t["vid"]).shift(1, fill_value=False)
-    v_i0 = t["speed"].where(began).groupby([t["vid"], began.groupby(t["vid"]).cumsum()]).transform("first")
-    viol = ctl & (t["leader_gap"] >= 0) & (t["leader_gap"] < k * v_i0)
-    return round(float(viol.sum()) * 0.1, 6), int((viol & began).sum()), viol, began
+def _controlled_gap_oracle(t, modes: tuple[str, ...], k: float):
+    """(seconds below Gap_min under control, inherited episodes, violation mask) from the truth file."""
+    viol, began = gap_min_masks(t, modes, k)
+    return round(float(viol.sum()) * 0.1, 6), int((viol & began).sum()), viol
 
 
 @pytest.mark.parametrize("seed, link", [
@@ -140,14 +137,12 @@ def test_gap_min_under_control_keeps_v_i0_through_fallback_steps(tmp_path, seed,
     """Control (and v_i0, Section II-A) runs from the first commanded or fallback step until release:
     a fallback step for want of a fresh command is inside it. Oracle: the rule recomputed from the
     truth file with pandas; the old rule (commanded steps only) must give something else here."""
-    import pandas as pd  # noqa: F401  (the oracle's types)
-
     sc = load_scenario("scenario1").with_duration(120.0, scale=True)
     s = run_scenario(sc, "optimal_control_inproc", seed, tmp_path, options=link, progress=False)
     t = pq.read_table(tmp_path / "trajectories.parquet",
                       columns=["step", "vid", "speed", "leader_gap", "mode"]).to_pandas().sort_values(["vid", "step"])
     k = sc.safety.gap_min_headway_s
-    secs, inherited, viol, _ = _controlled_gap_oracle(t, ("commanded", "fallback"), k)
+    secs, inherited, viol = _controlled_gap_oracle(t, ("commanded", "fallback"), k)
     sf = s["safety"]
     assert round(sf["gap_violation_controlled_s"], 6) == secs and sf["gap_inherited_controlled"] == inherited
     old_secs, old_inherited, *_ = _controlled_gap_oracle(t, ("commanded",), k)

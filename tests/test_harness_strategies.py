@@ -203,7 +203,7 @@ def test_a_string_option_keeps_text_that_looks_like_a_literal():
     cls = S.load_strategy("optimal_control")
     got = S.resolve_options(cls, "optimal_control", {"placement": "pooled", "pool_cmd": False})
     assert got["pool_cmd"] == "false"
-    assert S._convert("--opt x", str, 12) == "12" and S._convert("--opt x", str, 1.5) == "1.5"
+    assert S.convert_option("--opt x", str, 12) == "12" and S.convert_option("--opt x", str, 1.5) == "1.5"
 
 
 def test_rsu_config_of_a_partial_option_set_uses_the_default_command_validity(tmp_path):

@@ -21,11 +21,10 @@ ignore_terminal_interrupt_if_child()  # before the slow imports
 
 from messages import keys
 from messages.clock import WallClock
-from messages.errors import UserError
+from messages.errors import UserError, check_seed
 from messages.impairment import ImpairmentSpec, LinkModel, link_models
+from messages.schema import CMD_VALIDITY_MAX_S
 from messages.session import open_session
-
-CMD_TIMEOUT_MAX_S = 60.0  # s; the longest command validity the RSU accepts (rsu.process cmd_validity_s)
 
 DEFAULTS = {
     "site": keys.DEFAULT_SITE,
@@ -82,10 +81,9 @@ def _cli(args: argparse.Namespace) -> int:
     if args.pool is None and not args.vid:
         raise UserError("--vid", "the vehicle id this agent drives")
     t = conf["cmd_timeout_s"]
-    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= CMD_TIMEOUT_MAX_S):
-        raise UserError("--cmd-timeout", f"a number of seconds in (0, {CMD_TIMEOUT_MAX_S:g}]", t)
-    if isinstance(conf["seed"], bool) or not isinstance(conf["seed"], int) or not 0 <= conf["seed"] < 2**31:
-        raise UserError("--seed", "an integer 0 .. 2147483647", conf["seed"])
+    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= CMD_VALIDITY_MAX_S):
+        raise UserError("--cmd-timeout", f"a number of seconds in (0, {CMD_VALIDITY_MAX_S:g}]", t)
+    check_seed("--seed", conf["seed"])
     keys.check_id(conf["site"], "site")
     if args.vid:
         keys.check_id(args.vid, "vid")
