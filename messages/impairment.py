@@ -357,12 +357,17 @@ class ImpairedInbox(Generic[T]):
 
     `now` and `sent_time` must be on one clock: sim time in lockstep, or a monotonic wall clock
     with `sent_time` = receipt time in realtime. A message popped after its `deadline` counts as late.
+    `keep_dropped`: also keep each dropped message until `pop_dropped` (a recorder logs its fate).
     """
 
-    def __init__(self, model: LinkModel | None = None, counters: LinkCounters | None = None):
+    def __init__(self, model: LinkModel | None = None, counters: LinkCounters | None = None,
+                 keep_dropped: bool = False):
         self.model = model
         self.counters = counters if counters is not None else LinkCounters()
         self._queue: DelayQueue[T] = DelayQueue()
+        self._keep_dropped = keep_dropped
+        self._dropped: list[T] = []
+        self._dropped_lock = threading.Lock()
 
     def push(self, msg: T, stream: str, seq: int, sent_time: float, deadline: float | None = None) -> bool:
         """Receive one message; returns False if the link model drops it."""
@@ -370,9 +375,18 @@ class ImpairedInbox(Generic[T]):
         delay = 0.0 if self.model is None else self.model.fate(stream, seq)
         if delay is None:
             self.counters.add("dropped")
+            if self._keep_dropped:
+                with self._dropped_lock:
+                    self._dropped.append(msg)
             return False
         self._queue.push(msg, sent_time + delay, stream, seq, deadline)
         return True
+
+    def pop_dropped(self) -> list[T]:
+        """The messages dropped since the last call, in arrival order (empty unless `keep_dropped`)."""
+        with self._dropped_lock:
+            out, self._dropped = self._dropped, []
+        return out
 
     def pop_due(self, now: float) -> list[T]:
         """Every held message that is due at `now`, in (due, stream, seq) order."""

@@ -217,6 +217,7 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
     clock "wall" (realtime): due = receipt (time.monotonic) + delay, deadline shifted alike.
     `pop_due(now)` returns due messages in (due, stream, seq) order; `wait_for(expect)` blocks
     until the given seqs have physically arrived (lockstep's Tick.expect / Sense.expect_cmd_seq).
+    `keep_dropped`: `inbox.pop_dropped()` returns the messages the model dropped (for a recorder).
     """
 
     def __init__(
@@ -231,12 +232,13 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         counters: LinkCounters | None = None,
         check_key: bool = True,
         on_push: Callable[[], None] | None = None,
+        keep_dropped: bool = False,
     ):
         if clock not in ("sim", "wall"):
             raise ValueError(f"clock must be 'sim' or 'wall', got {clock!r}")
         super().__init__(expect, rejects, check_key)
         self.clock = clock
-        self.inbox: ImpairedInbox[M] = ImpairedInbox(model, counters)
+        self.inbox: ImpairedInbox[M] = ImpairedInbox(model, counters, keep_dropped)
         # stream -> the last ARRIVED_KEEP seqs received (insertion-ordered): `wait_for` asks for the
         # seq itself, so one forged huge seq cannot make every later wait return at once
         self._arrived: dict[str, dict[int, None]] = {}

@@ -213,7 +213,7 @@ class RsuNode:
         self._stats_due = 0.0  # sim s of the next rsu_stats write (every STATS_EVERY_S, and at close)
         self.bsms: ImpairedSubscriber[Bsm] = ImpairedSubscriber(
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
-            clock="sim" if self.lockstep else "wall", rejects=self.rejects,
+            clock="sim" if self.lockstep else "wall", rejects=self.rejects, keep_dropped=bool(conf.get("record")),
         )
         # lockstep: the commands of a step go out as a burst; let Zenoh batch them (realtime keeps express)
         self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=not self.lockstep)
@@ -232,8 +232,7 @@ class RsuNode:
             self.stats["warm_up_s"] = round(time.perf_counter() - w0, 3)
             self.stats["warm_up_sizes"] = n
         self._token = session.liveliness().declare_token(keys.alive_rsu(site))
-        self._up_model = None if spec.uplink.ideal else up_model
-        self.rec = RsuRecording(conf["record"], self.core, self._up_model) if conf.get("record") else None
+        self.rec = RsuRecording(conf["record"], self.core) if conf.get("record") else None
 
     # --- callbacks (Zenoh threads): hand over; never raise -----------------------------------
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -278,6 +277,8 @@ class RsuNode:
             newest = max(newest, bsm.sim_time)
             if self.rec is not None:  # on the step's own time (lockstep delivers at t + TIME_EPS)
                 self.rec.bsm(bsm, clock_now)
+        if self.rec is not None:  # lockstep: every BSM of the step has arrived (_wait_bsms), dropped or not
+            self.rec.dropped(self.bsms.inbox.pop_dropped(), clock_now)
         return newest
 
     def _decide(self, t: float, live: set[str] | None) -> dict[str, int]:
@@ -423,12 +424,11 @@ class RsuRecording:
     INFLOW_WINDOW_S = 300.0  # s; achieved inflow = ramp vehicles past the merge point in this window
     INFLOW_EVERY_S = 1.0  # s
 
-    def __init__(self, conf: dict, core: RsuCore, up_model):
+    def __init__(self, conf: dict, core: RsuCore):
         from sim_harness.recording import Recorder  # noqa: PLC0415  (rerun only when recording)
 
         self.rec = Recorder(Path(conf["path"]), conf["run_id"], blueprint=False)
-        self.core, self.up_model = core, up_model
-        self._last_seq: dict[str, int] = {}
+        self.core = core
         self._groups: dict[int, object] = {}
         self._merged: dict[str, float] = {}
         self._next_inflow = 0.0
@@ -440,16 +440,16 @@ class RsuRecording:
         return int(round(t / self.core.dt))
 
     def bsm(self, bsm: Bsm, now: float) -> None:
-        k = self._step(now)
-        last = self._last_seq.get(bsm.vid, -1)
-        if self.up_model is not None:  # seqs skipped over were lost (the seeded model says which)
-            for q in range(last + 1, bsm.seq):
-                if self.up_model.lost(bsm.vid, q):
-                    self.rec.log_v2x(k, now, "bsm", bsm.vid, q, bsm.sim_time, None, True)
-        self._last_seq[bsm.vid] = max(last, bsm.seq)
-        self.rec.log_v2x(k, now, "bsm", bsm.vid, bsm.seq, bsm.sim_time, now, False)
+        self.rec.log_v2x(self._step(now), now, "bsm", bsm.vid, bsm.seq, bsm.sim_time, now, False)
         if bsm.sim_time >= self._pos.get(bsm.vid, (-1.0,))[0]:
             self._pos[bsm.vid] = (bsm.sim_time, bsm.x, bsm.y)
+
+    def dropped(self, bsms: list[Bsm], now: float) -> None:
+        """BSMs the uplink dropped, logged at `now`, when the RSU learns their fate (a vehicle's last
+        ones too, which no later BSM would reveal); in (vid, seq) order, whatever the arrival order."""
+        k = self._step(now)
+        for bsm in sorted(bsms, key=lambda b: (b.vid, b.seq)):
+            self.rec.log_v2x(k, now, "bsm", bsm.vid, bsm.seq, bsm.sim_time, None, True)
 
     def step(self, t: float, events: list[object]) -> None:
         k = self._step(t)

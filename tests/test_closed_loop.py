@@ -420,3 +420,26 @@ def test_in_process_age_of_information_is_the_uplink_delay(tmp_path):
         s, _ = _inproc(tmp_path / str(lat), 30.0, uplink_latency_ms=lat)
         v = s["v2x"]
         assert v["aoi_p50_ms"] == pytest.approx(age, abs=1e-6) and v["aoi_p99_ms"] == pytest.approx(age, abs=1e-6), v
+
+
+def test_every_lost_bsm_is_on_record_the_last_ones_of_a_vehicle_too(tmp_path):
+    """Oracle: the seeded uplink model, replayed over every BSM each agent says it sent. The RSU's
+    /v2x/drops holds exactly those it dropped, a vehicle's last BSMs included (no later BSM of that
+    vehicle reveals them), and the counters agree."""
+    from messages.impairment import ImpairmentSpec, link_models
+    from test_recording_common import read_rows
+
+    s = run(tmp_path, 30.0, "placement=pooled", "uplink_loss=bernoulli", "uplink_loss_rate=0.3")
+    up, _ = link_models(ImpairmentSpec.from_dict({"uplink": {"loss": "bernoulli", "loss_rate": 0.3}}), 3)
+    sent = {}
+    for line in (tmp_path / "agent_stats.jsonl").read_text().splitlines():
+        st = json.loads(line)
+        if "vid" in st:
+            sent[st["vid"]] = st["uplink"]["sent"]
+    want = {(vid, q) for vid, n in sent.items() for q in range(n) if up.lost(vid, q)}
+    rows = read_rows(tmp_path / "rsu.rrd", "/v2x/drops")
+    got = [(v, q) for r in rows for kd, v, q in zip(r["kind"], r["vid"], r["seq"], strict=True) if kd == "bsm"]
+    assert len(got) == len(set(got))
+    assert set(got) == want and len(want) == s["v2x"]["bsm_sent"] - s["v2x"]["bsm_delivered"] > 100
+    last = {vid: max(q for v, q in want if v == vid) for vid in {v for v, _ in want}}
+    assert any(q == sent[vid] - 1 for vid, q in last.items())  # a vehicle's very last BSM, lost
