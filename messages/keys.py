@@ -18,8 +18,8 @@ Root `ecoramp/<site>`; one chunk per plane, then the kind, then the id where the
 | `ecoramp/<site>/alive/rsu`              | liveliness token | RSU                         |
 | `ecoramp/<site>/alive/harness`          | liveliness token | harness                     |
 
-Lockstep in pooled placement batches the simulator's plumbing per pool worker (`sim/senses`,
-`sim/actions`, and an `AckBatch` on the worker's ack key); V2X stays one key per vehicle.
+Pooled placement batches the simulator's plumbing per pool worker (`sim/senses`, `sim/actions`,
+and in lockstep an `AckBatch` on the worker's ack key); V2X stays one key per vehicle.
 One key per vehicle lets a router's access-control rules confine a vehicle to its own keys.
 The clock has one key per phase so that each process receives only the ticks it acts on (the RSU
 decide, the agents act): a tick carries one `expect` entry per vehicle, and every agent decoding

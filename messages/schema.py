@@ -282,7 +282,7 @@ BATCH_MAX = 1024  # agents in one pool worker's batch
 
 
 class _Batch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
-    """Base of the pool batches (lockstep, pooled placement): one message per worker and step
+    """Base of the pool batches (pooled placement): one message per worker and step
     instead of one per agent. Only the simulator's plumbing is batched; each agent still publishes
     its own BSMs and receives its own commands on its own keys. The items (field `_items`) are
     unique by `_item_id` and all of the batch's step."""
@@ -300,7 +300,7 @@ class _Batch(_Message, frozen=True, kw_only=True, forbid_unknown_fields=True):
 
 
 class SenseBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="senses"):
-    """Lockstep, pooled placement: the Sense of every agent one pool worker hosts, harness -> that worker.
+    """Pooled placement: the Sense of every agent one pool worker hosts, harness -> that worker.
     worker: the pool worker's id; senses: <= 1024, vids unique, every one of this step."""
 
     _items = "senses"
@@ -329,7 +329,7 @@ class AckBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, ta
 
 
 class ActionBatch(_Batch, frozen=True, kw_only=True, forbid_unknown_fields=True, tag="actions"):
-    """Lockstep, pooled placement: the `Action` of every agent of one worker's batch, pool worker ->
+    """Pooled placement: the `Action` of every agent of one worker's batch, pool worker ->
     harness.
     actions: <= 1024, vids unique, every one of this step."""
 

@@ -18,7 +18,8 @@ Lockstep step k (deterministic: nothing depends on when a message happens to arr
   4. apply the actions, simulationStep.
 Pooled lockstep carries steps 1 and 3 in one SenseBatch / AckBatch / ActionBatch per pool worker.
 Realtime: Sense(k) to every agent, sleep to the step's wall deadline, apply the latest action of
-each agent (agents and RSU run on their own timers), simulationStep.
+each agent (agents and RSU run on their own timers), simulationStep. Pooled realtime carries the
+Senses and Actions in one SenseBatch / ActionBatch per pool worker.
 """
 
 from __future__ import annotations
@@ -406,8 +407,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         # lockstep: one Sense per agent, all at once; let Zenoh batch the burst (realtime keeps express)
         self._pub_sense = PublisherPool(s, lambda vid: keys.sense(self.site, vid), express=not self.lockstep)
         self._pub_senses = PublisherPool(s, lambda worker: keys.senses(self.site, worker))
-        # pooled lockstep: sensing, acks and actions go one batch per pool worker (see PoolDriver)
-        self.batched = self.lockstep and o["placement"] == "pooled"
+        # pooled: sensing, acks (lockstep) and actions go one batch per pool worker (see PoolDriver)
+        self.batched = o["placement"] == "pooled"
         self._token = s.liveliness().declare_token(keys.alive_harness(self.site))
 
         common = {"site": self.site, "seed": run.seed, "clock": o["clock"], "epoch": self.epoch,

@@ -8,11 +8,11 @@ publishes `sim/action/<vid>` and `clock/ack/<vid>`, and holds the liveliness tok
 Lockstep, per step k: Sense(k) -> publish the BSM if due, Ack(sense, seq). Tick(act, expect) (the
 RSU's; the harness's while the RSU is down; a second one of the step is ignored) -> wait until the
 expected command seq has physically arrived, deliver what the downlink model says is due at t_k,
-decide, publish Action(k). In a pool worker (lockstep) the `PoolDriver` carries
-Sense, Ack and Action for all the worker's agents in one batch each.
+decide, publish Action(k). In a pool worker the `PoolDriver` carries Sense, Ack and Action for all
+the worker's agents in one batch each.
 Realtime: every Sense is a control period: BSM if due, deliver due commands, decide, Action -- the
 harness applies whatever action it has at its step; a command that becomes due in between is
-applied at once (the agent sleeps until then, woken by each arrival).
+applied at once (the agent, or its pool worker's driver, sleeps until then, woken by each arrival).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -39,8 +40,9 @@ _WAKE = object()  # realtime: a command is held (its due time may be now)
 
 class AgentNode:
     """The agent shell. `clock_mode` is "lockstep" or "realtime" (then the downlink delay runs on
-    the wall clock from receipt). `pooled` (lockstep only): no thread and no sense/tick/ack/action
-    keys of its own; its pool worker's `PoolDriver` calls `sense_step` and `act_step`."""
+    the wall clock from receipt). `pooled`: no thread and no sense/tick/ack/action keys of its own;
+    its pool worker's `PoolDriver` calls `sense_step` and `act_step` (lockstep) or `sense_step` and
+    `act_now` (realtime; `wake` is then called when a command arrives)."""
 
     def __init__(
         self,
@@ -52,6 +54,7 @@ class AgentNode:
         clock_mode: str = "lockstep",
         clock=None,
         pooled: bool = False,
+        wake: Callable[[], None] | None = None,
     ):
         self.site, self.vid, self.cfg = site, cfg.vid, cfg
         self.core = AgentCore(cfg)
@@ -69,14 +72,17 @@ class AgentNode:
         self._temp_id = j2735.temp_id(cfg.vid, seed)
         self.closed = threading.Event()
 
-        # pooled lockstep: the worker's PoolDriver hands this agent its Sense and Tick in batches
-        self.pooled = pooled and self.lockstep
+        # pooled: the worker's PoolDriver hands this agent its Sense (and Tick) in batches
+        self.pooled = pooled
         s, vid = session, self.vid
-        # a pool worker publishes its agents' BSMs in a burst: let Zenoh batch them
-        self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink, express=not self.pooled)
+        # a lockstep pool worker publishes its agents' BSMs in a burst: let Zenoh batch them (realtime
+        # keeps express: batching measured a longer loop)
+        self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink, express=not (pooled and self.lockstep))
+        if not self.lockstep and wake is None:
+            wake = lambda: self._events.put(_WAKE)  # noqa: E731
         self.cmds: ImpairedSubscriber[AccelCommand] = ImpairedSubscriber(
             s, keys.cmd(site, vid), downlink, expect=AccelCommand, clock="sim" if self.lockstep else "wall",
-            rejects=self.rejects, on_push=None if self.lockstep else (lambda: self._events.put(_WAKE)),
+            rejects=self.rejects, on_push=None if self.lockstep else wake,
         )
         self._subs: list = [self.cmds]
         self._pubs = [self._pub_bsm]
@@ -157,6 +163,15 @@ class AgentNode:
             self.missing_cmds += 1
         return self._decide(tick.step, tick.sim_time + TIME_EPS)
 
+    # --- realtime, in a pool worker (called by its driver) ---------------------------------------
+    def act_now(self) -> Action | None:
+        """Apply what is due by the wall clock now and decide on the latest sensing (None before any)."""
+        return None if self._sense is None else self._decide(self._sense.step, None)
+
+    def next_due(self) -> float | None:
+        """Monotonic time the earliest held command becomes due (None: none held, or not sensed yet)."""
+        return None if self._sense is None else self.cmds.inbox.next_due()
+
     def _act(self, step: int, now: float | None) -> None:
         self._put_action(self._decide(step, now))
 
@@ -210,52 +225,89 @@ class AgentNode:
 
 
 class PoolDriver:
-    """Lockstep in a pool worker: one `SenseBatch` in, one `AckBatch` and one `ActionBatch` out per
-    step, for all the worker's agents, handled one agent after the other on one thread.
+    """A pool worker's agents, handled one after the other on one thread: one `SenseBatch` in and one
+    `ActionBatch` out per step for all of them (lockstep: and one `AckBatch`).
 
     Per-agent Sense/Ack/Action messages and threads cost a Zenoh put, a callback and a thread
     wake-up each (x3 per agent and step, on 2 cores); the batch does the same work in one. The V2X
     side is untouched: each agent publishes its own BSMs and receives its own commands.
+    Realtime: each agent acts on its sensing at once; a command that becomes due in between (the
+    agents' `wake`, then the earliest due time) makes the agents it is due for act at once.
     `nodes`/`lock`: the worker's agents by vid (the worker adds and removes them under `lock`).
     """
 
     def __init__(self, session: zenoh.Session, site: str, worker: str, nodes: dict[str, AgentNode],
-                 lock: threading.Lock):
+                 lock: threading.Lock, realtime: bool = False):
         self.worker, self._nodes, self._lock = worker, nodes, lock
+        self.realtime = realtime
         self.rejects = RejectCounter()
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._batch: SenseBatch | None = None
-        self._acted = -1  # the last step acted on
+        self._acted = -1  # the last step acted on (lockstep)
         self._pub_ack = Publisher(session, keys.ack(site, worker))
         self._pub_act = Publisher(session, keys.actions(site, worker))
         def put(_key: str, msg: SenseBatch | Tick) -> None:  # the act key carries only act ticks
             self._events.put(msg)
 
-        self._subs = [
-            Subscriber(session, keys.senses(site, worker), put, expect=SenseBatch, rejects=self.rejects),
-            Subscriber(session, keys.tick(site, "act"), put, expect=Tick, rejects=self.rejects),
-        ]
+        self._subs = [Subscriber(session, keys.senses(site, worker), put, expect=SenseBatch, rejects=self.rejects)]
+        if not realtime:
+            self._subs.append(Subscriber(session, keys.tick(site, "act"), put, expect=Tick, rejects=self.rejects))
         self._thread = threading.Thread(target=self._run, name=f"pool-{worker}", daemon=True)
         self._thread.start()
 
+    def wake(self) -> None:
+        """Realtime: a command arrived for one of the agents (its due time may be now)."""
+        self._events.put(_WAKE)
+
     def _run(self) -> None:
-        while (ev := self._events.get()) is not None:
+        while True:
+            try:
+                ev = self._events.get(timeout=self._wait()) if self.realtime else self._events.get()
+            except queue.Empty:
+                ev = _WAKE
+            if ev is None:
+                break
             with self._lock:  # an agent is not stopped half-way through a phase
-                if isinstance(ev, SenseBatch):
+                if ev is _WAKE:
+                    self._act_due()
+                elif isinstance(ev, SenseBatch):
                     self._sense(ev)
                 else:
                     self._act(ev)
 
+    def _wait(self) -> float:
+        """Realtime: until the earliest due time of a command held by any agent (woken by arrivals)."""
+        with self._lock:
+            dues = [d for node in self._nodes.values() if (d := node.next_due()) is not None]
+        return IDLE_WAIT_S if not dues else min(IDLE_WAIT_S, max(0.0, min(dues) - time.monotonic()))
+
+    def _act_due(self) -> None:
+        """Realtime: the agents holding a command due by now act at once (one batch per step)."""
+        now = time.monotonic()
+        by_step: dict[int, list[Action]] = {}
+        for node in self._nodes.values():
+            due = node.next_due()
+            if due is not None and due <= now and (act := node.act_now()) is not None:
+                by_step.setdefault(act.step, []).append(act)
+        for step in sorted(by_step):
+            self._pub_act.put(ActionBatch(step=step, worker=self.worker, actions=by_step[step]))
+
     def _sense(self, batch: SenseBatch) -> None:
         self._batch = batch
-        acks = []
+        acks, hosted = [], []
         for s in batch.senses:
             node = self._nodes.get(s.vid)
             if node is None:  # not (or no longer) hosted here: the harness times it out
                 self.rejects.add("not_hosted")
-            else:
-                acks.append(node.sense_step(s))
-        self._pub_ack.put(AckBatch(step=batch.step, phase="sense", worker=self.worker, acks=acks))
+                continue
+            acks.append(node.sense_step(s))
+            hosted.append(node)
+        if not self.realtime:
+            self._pub_ack.put(AckBatch(step=batch.step, phase="sense", worker=self.worker, acks=acks))
+            return
+        # every BSM is out before any agent decides: the RSU waits for the period's last BSM
+        acts = [act for node in hosted if (act := node.act_now()) is not None]
+        self._pub_act.put(ActionBatch(step=batch.step, worker=self.worker, actions=acts))
 
     def _act(self, tick: Tick) -> None:
         batch = self._batch

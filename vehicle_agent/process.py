@@ -104,10 +104,11 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     lock = threading.Lock()
     connect = conf["connect"] if isinstance(conf["connect"], list) or conf["connect"] is None else [conf["connect"]]
 
-    pooled = pool is not None and conf["clock"] == "lockstep"  # batched lockstep plumbing (PoolDriver)
+    pooled = pool is not None  # batched plumbing (PoolDriver)
+    realtime = conf["clock"] == "realtime"
 
     with open_session("client", connect, None, conf["zenoh_config"]) as session:
-        driver = PoolDriver(session, conf["site"], pool, nodes, lock) if pooled else None
+        driver = PoolDriver(session, conf["site"], pool, nodes, lock, realtime=realtime) if pooled else None
 
         def start(vid: str) -> None:
             cfg = AgentConfig(
@@ -117,7 +118,8 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
             )
             with lock:  # the driver takes the lock too: it cannot batch the agent before it is registered
                 nodes[vid] = AgentNode(session, conf["site"], cfg, downlink, seed=int(conf["seed"]),
-                                       clock_mode=conf["clock"], clock=wall, pooled=pooled)
+                                       clock_mode=conf["clock"], clock=wall, pooled=pooled,
+                                       wake=driver.wake if driver is not None and realtime else None)
 
         def finish(vid: str) -> None:
             with lock:
