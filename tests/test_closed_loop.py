@@ -443,3 +443,16 @@ def test_every_lost_bsm_is_on_record_the_last_ones_of_a_vehicle_too(tmp_path):
     assert set(got) == want and len(want) == s["v2x"]["bsm_sent"] - s["v2x"]["bsm_delivered"] > 100
     last = {vid: max(q for v, q in want if v == vid) for vid in {v for v, _ in want}}
     assert any(q == sent[vid] - 1 for vid, q in last.items())  # a vehicle's very last BSM, lost
+
+
+def test_every_summary_key_is_explained_in_the_readme(ideal):
+    """README's summary.json table names every key a real run writes (two levels down), so it cannot rot."""
+    import re
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = readme.split("### What `summary.json` holds", 1)[1].split("\n## ", 1)[0]
+    named = set(re.findall(r"`([a-z0-9_]+)", table)) | {"overall", "mainline", "ramp"}
+    _, s = ideal
+    keys = {k for sec in s.values() for k in sec}
+    keys |= {k for group in s["metrics"].values() for k in group}
+    assert set(s) <= named and keys - named == set()
