@@ -493,9 +493,13 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self.inbox.cv.notify_all()
 
     def _hosted_by(self, vid: str, worker: str) -> bool:
-        """A batch speaks only for the worker's own agents (as a key speaks for its own vehicle)."""
-        if self.spawner.worker_of(vid) == worker:
+        """A batch speaks only for the worker's own agents (as a key speaks for its own vehicle); the
+        late answer of an agent stopped since (its vehicle left, or it was declared hung) is dropped."""
+        host = self.spawner.worker_of(vid)
+        if host == worker:
             return True
+        if host is None and vid in self._known:
+            return False
         self.rejects.add("wrong_worker")
         return False
 
@@ -771,6 +775,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 "rsu_missed_steps": self.counters.get("rsu_missed_steps", 0),
                 "rsu_restarts": self.counters.get("rsu_restarts", 0),
                 "realtime_overruns": self.counters.get("realtime_overruns", 0),
+                "agent_errors": sum(a.get("agent_errors", 0) for a in agents),
                 "kills": self.kills,
             },
         }

@@ -3,13 +3,15 @@
 Keys (see `messages.keys`): it reads `sim/sense/<vid>` (its own sensors, exact) and `clock/tick/act`,
 publishes `v2x/bsm/<vid>` (uplink), reads `v2x/cmd/<vid>` (downlink, impaired here at the receiver),
 publishes `sim/action/<vid>` and `clock/ack/<vid>`, and holds the liveliness token
-`alive/agent/<vid>` while it lives.
+`alive/agent/<vid>` while it lives. In a pool worker its V2X keys and token are its own, and the
+worker's `PoolDriver` takes the simulator's side instead (`sim/senses/<worker>`, `sim/actions/<worker>`,
+and in lockstep `clock/tick/act` and an `AckBatch` on `clock/ack/<worker>`).
 
 Lockstep, per step k: Sense(k) -> publish the BSM if due, Ack(sense, seq). Tick(act, expect) (the
 RSU's; the harness's while the RSU is down; a second one of the step is ignored) -> wait until the
 expected command seq has physically arrived, deliver what the downlink model says is due at t_k,
 decide, publish Action(k). In a pool worker the `PoolDriver` carries Sense, Ack and Action for all
-the worker's agents in one batch each.
+the worker's agents in one batch each (realtime: Sense and Action).
 Realtime: every Sense is a control period: BSM if due, deliver due commands, decide, Action -- the
 harness applies whatever action it has at its step; a command that becomes due in between is
 applied at once (the agent, or its pool worker's driver, sleeps until then, woken by each arrival).
@@ -17,6 +19,7 @@ applied at once (the agent, or its pool worker's driver, sleeps until then, woke
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -35,6 +38,8 @@ from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_o
 LOCKSTEP_WAIT_S = 5.0  # s (wall); an expected command that has not arrived by then is counted missing
 TIME_EPS = 1e-9  # s; delivery at sent+delay must not slip a step to float round-off
 IDLE_WAIT_S = 0.2  # s (wall); how often an idle agent looks at `closed`
+STOPPED_KEEP = 4096  # vids a pool driver remembers as stopped
+log = logging.getLogger(__name__)
 _WAKE = object()  # realtime: a command is held (its due time may be now)
 
 
@@ -79,6 +84,8 @@ class AgentNode:
         # keeps express: batching measured a longer loop)
         self._pub_bsm = Publisher(s, keys.bsm(site, vid), counters=self.uplink, express=not (pooled and self.lockstep))
         if not self.lockstep and wake is None:
+            if pooled:  # nothing would read the agent's own queue
+                raise ValueError("a pooled realtime agent needs its driver's wake")
             wake = lambda: self._events.put(_WAKE)  # noqa: E731
         self.cmds: ImpairedSubscriber[AccelCommand] = ImpairedSubscriber(
             s, keys.cmd(site, vid), downlink, expect=AccelCommand, clock="sim" if self.lockstep else "wall",
@@ -233,7 +240,9 @@ class PoolDriver:
     side is untouched: each agent publishes its own BSMs and receives its own commands.
     Realtime: each agent acts on its sensing at once; a command that becomes due in between (the
     agents' `wake`, then the earliest due time) makes the agents it is due for act at once.
-    `nodes`/`lock`: the worker's agents by vid (the worker adds and removes them under `lock`).
+    `nodes`/`lock`: the worker's agents by vid (the worker adds and removes them under `lock`, and
+    tells `stopped(vid)`). An agent whose step raises is counted and logged and skipped for that
+    step; the others go on (one thread per agent would have lost only that agent).
     """
 
     def __init__(self, session: zenoh.Session, site: str, worker: str, nodes: dict[str, AgentNode],
@@ -244,6 +253,9 @@ class PoolDriver:
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._batch: SenseBatch | None = None
         self._acted = -1  # the last step acted on (lockstep)
+        self._stopped: dict[str, None] = {}  # the last STOPPED_KEEP vids stopped here (late Senses for them are no reject)
+        self._wake_pending = False
+        self.agent_errors = 0
         self._pub_ack = Publisher(session, keys.ack(site, worker))
         self._pub_act = Publisher(session, keys.actions(site, worker))
         def put(_key: str, msg: SenseBatch | Tick) -> None:  # the act key carries only act ticks
@@ -256,8 +268,27 @@ class PoolDriver:
         self._thread.start()
 
     def wake(self) -> None:
-        """Realtime: a command arrived for one of the agents (its due time may be now)."""
-        self._events.put(_WAKE)
+        """Realtime: a command arrived for one of the agents (its due time may be now). Wakes queued
+        before the driver looks are one (a burst of commands costs one pass over the agents)."""
+        if not self._wake_pending:
+            self._wake_pending = True
+            self._events.put(_WAKE)
+
+    def stopped(self, vid: str) -> None:
+        """The worker stopped this agent (call under `lock`): Senses queued for it are not rejects."""
+        self._stopped[vid] = None
+        if len(self._stopped) > STOPPED_KEEP:
+            del self._stopped[next(iter(self._stopped))]
+
+    def _each(self, fn, node: AgentNode, *args):
+        """fn(node, *args); an agent's failure is its own (counted, logged, None)."""
+        try:
+            return fn(node, *args)
+        except Exception as exc:  # noqa: BLE001 -- one agent's bug must not stop the worker's others
+            self.agent_errors += 1
+            if self.agent_errors <= 3 or self.agent_errors % 1000 == 0:
+                log.error("agent %s failed (%d so far): %r", node.vid, self.agent_errors, exc, exc_info=exc)
+            return None
 
     def _run(self) -> None:
         while True:
@@ -269,6 +300,7 @@ class PoolDriver:
                 break
             with self._lock:  # an agent is not stopped half-way through a phase
                 if ev is _WAKE:
+                    self._wake_pending = False  # (before the pass: a command arriving during it wakes again)
                     self._act_due()
                 elif isinstance(ev, SenseBatch):
                     self._sense(ev)
@@ -287,7 +319,7 @@ class PoolDriver:
         by_step: dict[int, list[Action]] = {}
         for node in self._nodes.values():
             due = node.next_due()
-            if due is not None and due <= now and (act := node.act_now()) is not None:
+            if due is not None and due <= now and (act := self._each(AgentNode.act_now, node)) is not None:
                 by_step.setdefault(act.step, []).append(act)
         for step in sorted(by_step):
             self._pub_act.put(ActionBatch(step=step, worker=self.worker, actions=by_step[step]))
@@ -298,15 +330,17 @@ class PoolDriver:
         for s in batch.senses:
             node = self._nodes.get(s.vid)
             if node is None:  # not (or no longer) hosted here: the harness times it out
-                self.rejects.add("not_hosted")
+                if s.vid not in self._stopped:
+                    self.rejects.add("not_hosted")
                 continue
-            acks.append(node.sense_step(s))
-            hosted.append(node)
+            if (ack := self._each(AgentNode.sense_step, node, s)) is not None:
+                acks.append(ack)
+                hosted.append(node)
         if not self.realtime:
             self._pub_ack.put(AckBatch(step=batch.step, phase="sense", worker=self.worker, acks=acks))
             return
         # every BSM is out before any agent decides: the RSU waits for the period's last BSM
-        acts = [act for node in hosted if (act := node.act_now()) is not None]
+        acts = [act for node in hosted if (act := self._each(AgentNode.act_now, node)) is not None]
         self._pub_act.put(ActionBatch(step=batch.step, worker=self.worker, actions=acts))
 
     def _act(self, tick: Tick) -> None:
@@ -318,13 +352,14 @@ class PoolDriver:
         deadline = time.monotonic() + LOCKSTEP_WAIT_S  # one wait for the batch, as agents in parallel would
         for s in batch.senses:
             node = self._nodes.get(s.vid)
-            act = node.act_step(tick, max(0.0, deadline - time.monotonic())) if node is not None else None
+            act = None if node is None else self._each(AgentNode.act_step, node, tick, max(0.0, deadline - time.monotonic()))
             if act is not None:
                 acts.append(act)
         self._pub_act.put(ActionBatch(step=tick.step, worker=self.worker, actions=acts))
 
     def stats(self) -> dict:
-        return {"pool": self.worker, "rejected": self.rejects.total, "rejected_by_reason": self.rejects.as_dict()}
+        return {"pool": self.worker, "rejected": self.rejects.total, "rejected_by_reason": self.rejects.as_dict(),
+                "agent_errors": self.agent_errors}
 
     def close(self) -> None:
         self._events.put(None)

@@ -124,6 +124,8 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
         def finish(vid: str) -> None:
             with lock:
                 node = nodes.pop(vid, None)
+                if driver is not None:
+                    driver.stopped(vid)
             if node is not None:
                 node.close()
                 _report(conf.get("stats_file"), node.stats())
