@@ -24,11 +24,27 @@ class UserError(ValueError):
 SEED_MAX = 2**31 - 1  # the largest run seed (SUMO takes a signed 32-bit one)
 
 
+def is_seed(seed: object) -> bool:
+    """Whether `seed` is a run seed: an integer 0 .. SEED_MAX."""
+    return isinstance(seed, int) and not isinstance(seed, bool) and 0 <= seed <= SEED_MAX
+
+
 def check_seed(field: str, seed: object) -> int:
     """A run seed: an integer 0 .. SEED_MAX (UserError naming `field` otherwise)."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+    if not is_seed(seed):
         raise UserError(field, f"an integer 0 .. {SEED_MAX}", seed)
     return seed
+
+
+def writable_dir(path, field: str = "--out") -> None:
+    """Create directory `path` if need be and prove it writable (UserError naming `field` otherwise)."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".ecoramp-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise UserError(field, "a directory that can be created and written", f"{path}: {exc.strerror}") from None
 
 
 def read_utf8(path, field: str, what: str) -> str:

@@ -27,7 +27,7 @@ from msgspec import inspect as mi
 from msgspec.structs import force_setattr
 
 from messages import j2735
-from messages.errors import CodecError
+from messages.errors import CodecError, UserError
 
 SCHEMA_VERSION = 1
 
@@ -54,6 +54,16 @@ HORIZON_MAX = 3600.0  # s
 DT_MAX = 60.0  # s
 CMD_VALIDITY_MAX_S = 60.0  # s; the longest command validity (valid_until - issued_at) a site may use
 L_MAIN_MAX = 1.0e5  # m
+
+
+
+def check_cmd_validity(field: str, seconds: object) -> float:
+    """A command validity or an agent's command timeout: seconds in (0, CMD_VALIDITY_MAX_S]
+    (UserError naming `field` otherwise)."""
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not 0 < seconds <= CMD_VALIDITY_MAX_S:
+        raise UserError(field, f"a number of seconds in (0, {CMD_VALIDITY_MAX_S:g}]", seconds)
+    return float(seconds)
+
 
 EDGE_PATTERN = r"\A[^\x00-\x1f\x7f]*\Z"
 PATTERN_PATTERN = r"\A[MR]*\Z"

@@ -35,9 +35,9 @@ import zenoh
 from messages import keys
 from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
-from messages.errors import UserError, check_seed, read_utf8
+from messages.errors import UserError, check_seed, read_utf8, writable_dir
 from messages.impairment import ImpairmentSpec, link_models
-from messages.schema import CANDIDATES_MAX, CMD_VALIDITY_MAX_S, AccelCommand, Bsm, CandidateScore, GroupAnnounce, PlanAnnounce, Tick
+from messages.schema import CANDIDATES_MAX, AccelCommand, Bsm, CandidateScore, GroupAnnounce, PlanAnnounce, Tick, check_cmd_validity
 from messages.session import open_session
 from messages.transport import ImpairedSubscriber, Publisher, PublisherPool, Subscriber
 from rsu import _kernels as kernels
@@ -82,9 +82,7 @@ class RsuCore:
         self.table = VehicleTable()
         self.stats = {"cmd_sent": 0, "release_sent": 0}
         # the site's command validity (valid_until - issued_at); the harness sets it to the agents' timeout
-        self.cmd_validity_s = conf.get("cmd_validity_s", CMD_VALIDITY_S)
-        if not (isinstance(self.cmd_validity_s, (int, float)) and 0 < self.cmd_validity_s <= CMD_VALIDITY_MAX_S):
-            raise UserError("cmd_validity_s", f"a number of seconds in (0, {CMD_VALIDITY_MAX_S:g}]", self.cmd_validity_s)
+        self.cmd_validity_s = check_cmd_validity("cmd_validity_s", conf.get("cmd_validity_s", CMD_VALIDITY_S))
         self._release_until: dict[str, float] = {}  # vid -> sim time its release stops being repeated
         self.compute_s: list[float] = []  # wall s per decide (telemetry: nothing decides on it)
         self._cmd_seq: dict[str, int] = {}
@@ -619,13 +617,7 @@ def _cli(args: argparse.Namespace) -> int:
     conf = _load_conf(args)
     out = Path(args.out) if args.out else None
     if out:
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-            probe = out / ".ecoramp-write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as exc:
-            raise UserError("--out", "a directory that can be created and written", f"{out}: {exc.strerror}") from None
+        writable_dir(out)
     mode = "router" if args.listen or not args.connect else "client"
     stop = threading.Event()
     stop_on_signals(stop, args.lifeline)

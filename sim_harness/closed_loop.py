@@ -46,7 +46,7 @@ from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.errors import RunFailure, UserError
 from messages.impairment import DELAY_MAX, ImpairmentSpec, link_models
-from messages.schema import CMD_VALIDITY_MAX_S, AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
+from messages.schema import AccelCommand, Ack, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick, check_cmd_validity
 from messages.session import Router, configured_endpoints, unbindable, zenoh_config
 from messages.transport import Publisher, PublisherPool, Subscriber
 
@@ -107,8 +107,8 @@ def check_control_options(o: dict) -> None:
             raise UserError(f"--opt {key}", f"one of {', '.join(allowed)}", o[key])
     if "speed" in o and not (math.isfinite(o["speed"]) and o["speed"] > 0):
         raise UserError("--opt speed", "a finite number > 0", o["speed"])
-    if "cmd_timeout_s" in o and not 0 < o["cmd_timeout_s"] <= CMD_VALIDITY_MAX_S:  # (the RSU's command validity)
-        raise UserError("--opt cmd_timeout_s", f"a number of seconds in (0, {CMD_VALIDITY_MAX_S:g}]", o["cmd_timeout_s"])
+    if "cmd_timeout_s" in o:  # (the RSU's command validity)
+        check_cmd_validity("--opt cmd_timeout_s", o["cmd_timeout_s"])
     if "workers" in o and not 1 <= o["workers"] <= MAX_POOL_WORKERS:
         raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
     if o.get("pool_cmd") and o.get("placement") != "pooled":

@@ -18,7 +18,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from messages.errors import SEED_MAX, UserError
+from messages.errors import SEED_MAX, UserError, is_seed
 
 from .scenario import BUILTIN, load_scenario
 from .strategies import STRATEGIES, add_strategy_arguments
@@ -92,8 +92,8 @@ def main(args: argparse.Namespace) -> int:
     try:
         seed = int(args.seed)
     except ValueError:
-        seed = -1
-    if not 0 <= seed <= SEED_MAX:
+        seed = None
+    if not is_seed(seed):
         raise UserError("--seed", f"an integer 0 .. {SEED_MAX}", args.seed)
     step = _float("--step", args.step, lo=STEP_MIN_S, hi=1.0, strict=False)
     duration = scenario.total_s

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from messages.errors import UserError
+from messages.errors import UserError, writable_dir
 
 from . import tomlw
 from .metrics import M_PER_MILE, TIMESERIES_COLUMNS, VEHICLE_COLUMNS, Metrics
@@ -211,19 +211,13 @@ def run_scenario(
         raise UserError("--step", f"a step in [{STEP_MIN_S:g}, 1] s (SUMO's shortest is {STEP_MIN_S:g} s)", step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError("--out", "a directory that can be created and written", f"{out_dir}: {exc.strerror}") from None
+    writable_dir(out_dir)  # before anything of a previous run is removed
     try:
         for name in OUTPUT_FILES:
             (out_dir / name).unlink(missing_ok=True)
         for old in [*out_dir.glob("rsu_stats.restart*.json"), *out_dir.glob("rsu_stats*.json.tmp"),
                     *out_dir.glob("rsu.restart*.rrd")]:
             old.unlink()  # (rsu.process.stats_file / recording_file of a restart; a killed RSU's unfinished write)
-        probe = out_dir / ".ecoramp-write-test"
-        probe.write_text("")
-        probe.unlink()
     except OSError as exc:
         raise UserError("--out", "a directory that can be created and written", f"{out_dir}: {exc.strerror}") from None
     run_id = run_id or f"{scenario.name}-{strategy}-seed{seed}-{uuid.uuid4().hex[:8]}"

@@ -67,7 +67,7 @@ from typing import Any
 
 import numpy as np
 
-from messages.errors import SEED_MAX, UserError, read_utf8
+from messages.errors import SEED_MAX, UserError, is_seed, read_utf8
 from messages.impairment import JITTER_DISTS, LOSS_MODELS
 from messages.schema import CMD_VALIDITY_MAX_S
 
@@ -308,7 +308,7 @@ def parse_study(text: str, path: Path) -> Study:
         duration = scenarios[0].total_s
     seeds = st.get("seeds")
     if (not isinstance(seeds, list) or not seeds
-            or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= SEED_MAX for s in seeds)):
+            or not all(is_seed(s) for s in seeds)):
         raise UserError("study.seeds", f"a non-empty list of integers 0 .. {SEED_MAX}", seeds)
     if len(set(seeds)) != len(seeds):
         raise UserError("study.seeds", "a list without repeats", seeds)

@@ -43,6 +43,11 @@ log = logging.getLogger(__name__)
 _WAKE = object()  # realtime: a command is held (its due time may be now)
 
 
+def _wait_until(due: float | None) -> float:
+    """Wall s to sleep for a command due at monotonic time `due` (None: none held), at most IDLE_WAIT_S."""
+    return IDLE_WAIT_S if due is None else min(IDLE_WAIT_S, max(0.0, due - time.monotonic()))
+
+
 class AgentNode:
     """The agent shell. `clock_mode` is "lockstep" or "realtime" (then the downlink delay runs on
     the wall clock from receipt). `pooled`: no thread and no sense/tick/ack/action keys of its own;
@@ -123,9 +128,9 @@ class AgentNode:
                 break
             if ev is _WAKE:
                 # realtime: a command that becomes due between two sensing periods is applied at once
-                due = self.cmds.inbox.next_due()
-                if due is not None and due <= time.monotonic() and self._sense is not None:
-                    self._act(self._sense.step, None)
+                due = self.next_due()
+                if due is not None and due <= time.monotonic():
+                    self._put_action(self.act_now())
             elif isinstance(ev, Sense):
                 self._handle_sense(ev)
             else:
@@ -134,17 +139,14 @@ class AgentNode:
     def _wait(self) -> float:
         """Lockstep: idle until the next event. Realtime: until the next event or the due time of
         the earliest held command (woken by each arrival, so nothing polls)."""
-        due = None if self.lockstep or self._sense is None else self.cmds.inbox.next_due()
-        if due is None:
-            return IDLE_WAIT_S
-        return min(IDLE_WAIT_S, max(0.0, due - time.monotonic()))
+        return _wait_until(None if self.lockstep else self.next_due())
 
     def _handle_sense(self, sense: Sense) -> None:
         ack = self.sense_step(sense)
         if self.lockstep:
             self._pub_ack.put(ack)
         else:
-            self._act(sense.step, None)
+            self._put_action(self.act_now())
 
     def _handle_act(self, tick: Tick) -> None:
         if self._sense is None or tick.step != self._sense.step or tick.step <= self._acted:
@@ -178,9 +180,6 @@ class AgentNode:
     def next_due(self) -> float | None:
         """Monotonic time the earliest held command becomes due (None: none held, or not sensed yet)."""
         return None if self._sense is None else self.cmds.inbox.next_due()
-
-    def _act(self, step: int, now: float | None) -> None:
-        self._put_action(self._decide(step, now))
 
     def _put_action(self, act: Action | None) -> None:
         if act is not None:
@@ -311,7 +310,7 @@ class PoolDriver:
         """Realtime: until the earliest due time of a command held by any agent (woken by arrivals)."""
         with self._lock:
             dues = [d for node in self._nodes.values() if (d := node.next_due()) is not None]
-        return IDLE_WAIT_S if not dues else min(IDLE_WAIT_S, max(0.0, min(dues) - time.monotonic()))
+        return _wait_until(min(dues, default=None))
 
     def _act_due(self) -> None:
         """Realtime: the agents holding a command due by now act at once (one batch per step)."""

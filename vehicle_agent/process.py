@@ -23,7 +23,7 @@ from messages import keys
 from messages.clock import WallClock
 from messages.errors import UserError, check_seed
 from messages.impairment import ImpairmentSpec, LinkModel, link_models
-from messages.schema import CMD_VALIDITY_MAX_S
+from messages.schema import check_cmd_validity
 from messages.session import open_session
 
 DEFAULTS = {
@@ -80,9 +80,8 @@ def _cli(args: argparse.Namespace) -> int:
         raise UserError("--connect", "the RSU router endpoint, e.g. tcp/127.0.0.1:PORT")
     if args.pool is None and not args.vid:
         raise UserError("--vid", "the vehicle id this agent drives")
-    t = conf["cmd_timeout_s"]
-    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= CMD_VALIDITY_MAX_S):
-        raise UserError("--cmd-timeout", f"a number of seconds in (0, {CMD_VALIDITY_MAX_S:g}]", t)
+    if conf["cmd_timeout_s"] is not None:
+        check_cmd_validity("--cmd-timeout", conf["cmd_timeout_s"])
     check_seed("--seed", conf["seed"])
     keys.check_id(conf["site"], "site")
     if args.vid:
