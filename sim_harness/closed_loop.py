@@ -54,6 +54,7 @@ from rsu.params import GAP_REF_MARGIN
 from rsu.process import recording_file as rsu_recording_file
 from rsu.process import stats_file as rsu_stats_file
 
+from .interrupts import signals_held
 from .network import E_MAIN_ACC, through_lane
 from .spawner import PLACEMENTS, AgentSpawner
 from .strategies import RunContext, Strategy
@@ -453,8 +454,9 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         cmd = [sys.executable, "-m", "rsu.process", "--connect", self.endpoint, "--site", self.site,
                "--config-json", json.dumps(conf), "--out", str(self.out), "--lifeline"]
         self._rsu_log = open(self.out / "rsu.log", "ab")
-        self.rsu = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._rsu_log, stderr=self._rsu_log,
-                                    env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        with signals_held():  # a Ctrl-C in Popen would leave an RSU we never knew of
+            self.rsu = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=self._rsu_log, stderr=self._rsu_log,
+                                        env={**os.environ, "PYTHONUNBUFFERED": "1"})
         if not self.inbox.wait(lambda: self.inbox.rsu_alive or self.rsu.poll() is not None, RSU_START_TIMEOUT_S) \
                 or not self.inbox.rsu_alive:
             raise RunFailure(f"the RSU process did not start; see {self.out / 'rsu.log'}")

@@ -24,6 +24,8 @@ from pathlib import Path
 
 from messages.errors import RunFailure, UserError
 
+from .interrupts import signals_held
+
 PLACEMENTS = ("process", "pooled")
 STOP_GRACE_S = 3.0  # s; then SIGKILL
 POOL_WORKERS = 2  # workers for `pooled`: one per core of the target machine
@@ -61,7 +63,8 @@ class AgentSpawner:
         if placement == "pooled":
             for i in range(max(1, workers)):
                 self.worker_names.append(f"w{i}")
-                self._workers.append(self._popen(["--pool", self.worker_names[-1]]))
+                with signals_held():  # a Ctrl-C in Popen would leave a child we never knew of
+                    self._workers.append(self._popen(["--pool", self.worker_names[-1]]))
 
     def command(self, extra: list[str]) -> list[str]:
         """The command line of one child (`extra`: `--vid VID` or `--pool NAME`)."""
@@ -82,7 +85,8 @@ class AgentSpawner:
     def spawn(self, vid: str) -> None:
         self.spawned += 1
         if self.placement == "process":
-            self._procs[vid] = self._popen(["--vid", vid])
+            with signals_held():  # a Ctrl-C in Popen would leave a child we never knew of
+                self._procs[vid] = self._popen(["--vid", vid])
             return
         # Least-loaded worker; ties to the lowest index, so placement is deterministic.
         loads = [0] * len(self._workers)
@@ -99,10 +103,11 @@ class AgentSpawner:
 
     def stop(self, vid: str) -> None:
         if self.placement == "process":
-            p = self._procs.pop(vid, None)
-            if p is not None:
-                _close_stdin(p)  # the agent exits on EOF; reaped in reap()
+            p = self._procs.get(vid)
+            if p is not None:  # in _stopping before out of _procs: a Ctrl-C between finds it in one
                 self._stopping.append(p)
+                del self._procs[vid]
+                _close_stdin(p)  # the agent exits on EOF; reaped in reap()
             return
         w = self._where.pop(vid, None)
         if w is not None:

@@ -71,6 +71,7 @@ from messages.errors import SEED_MAX, UserError, is_seed, read_utf8
 from messages.impairment import JITTER_DISTS, LOSS_MODELS
 from messages.schema import CMD_VALIDITY_MAX_S
 
+from .interrupts import signals_held
 from .sumo import STEP_MIN_S
 
 # part of every run key: bump when the meaning of a resolved config changes, or what a run of it does
@@ -715,10 +716,11 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
                 _write_run_json(study, run, d)
                 log = open(d / "worker.log", "ab")
                 spawning, proc = (run, log), None
-                proc = subprocess.Popen([sys.executable, "-m", "sim_harness.study", "--run-dir", str(d)],
-                                        stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=_child_env(),
-                                        start_new_session=True)
-                running.append(_Child(run, proc, time.monotonic(), log))
+                with signals_held():  # a Ctrl-C in Popen would leave a run, in its own session, we never knew of
+                    proc = subprocess.Popen([sys.executable, "-m", "sim_harness.study", "--run-dir", str(d)],
+                                            stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT,
+                                            env=_child_env(), start_new_session=True)
+                    running.append(_Child(run, proc, time.monotonic(), log))
                 spawning = None
                 journal.write("start", run, pid=proc.pid)
             time.sleep(POLL_S)

@@ -1,16 +1,23 @@
-"""AgentSpawner: the pool command's config survives a remote shell, and a pool command that
-cannot start or dies at once is a one-line error, not a traceback."""
+"""AgentSpawner: the pool command's config survives a remote shell, a pool command that cannot
+start or dies at once is a one-line error, not a traceback, and a Ctrl-C while a child starts
+leaves no child the harness does not know of."""
 
 from __future__ import annotations
 
 import json
+import os
 import shlex
+import signal
+import subprocess
 import sys
+import time
 
 import pytest
 
 from messages.errors import RunFailure, UserError
 from messages.session import free_port, loopback_endpoint
+from sim_harness import spawner as spawner_mod
+from sim_harness.interrupts import signals_held
 from sim_harness.spawner import AgentSpawner
 from vehicle_agent import process as agent_process
 
@@ -83,3 +90,59 @@ def test_cli_reports_a_pool_worker_that_died_in_one_line(tmp_path):
     assert "pool worker" in lines[-1] or "exited" in lines[-1], res.stderr
     assert "Traceback" not in res.stderr
     assert (out / "summary.json").exists()  # what it had is written (partial)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _raising_handler(signum, _frame):
+    raise _Stop(signum)
+
+
+def test_a_ctrl_c_while_an_agent_starts_leaves_it_known_and_it_is_stopped(tmp_path, monkeypatch):
+    """The signal lands after the fork, before Popen returns (where a real Ctrl-C did land: a run
+    counted 6 agents spawned, and one outlived the harness). The spawner must still hold the child,
+    so that the run's stop waits for it; the interrupt then goes on as if it came just after."""
+    real_popen = subprocess.Popen
+    started: list[subprocess.Popen] = []
+
+    def popen_then_ctrl_c(cmd, **kw):
+        p = real_popen([sys.executable, "-c", "import sys; sys.stdin.read()"], stdin=subprocess.PIPE,
+                       stdout=kw["stdout"], stderr=kw["stderr"])
+        started.append(p)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)  # the handler runs here, inside "Popen"
+        return p
+
+    sp = AgentSpawner("process", CONF, tmp_path)
+    monkeypatch.setattr(spawner_mod.subprocess, "Popen", popen_then_ctrl_c)
+    old = signal.signal(signal.SIGINT, _raising_handler)
+    try:
+        with pytest.raises(_Stop):
+            sp.spawn("m000001")
+        assert signal.getsignal(signal.SIGINT) is _raising_handler  # put back
+    finally:
+        signal.signal(signal.SIGINT, old)
+        sp.close()
+    (child,) = started
+    alive = child.poll() is None
+    if alive:  # (a failing spawner: do not leave it behind)
+        child.kill()
+        child.wait()
+    assert not alive, "the child started during the Ctrl-C outlived the spawner's close()"
+
+
+def test_signals_held_raises_each_held_signal_once_after_the_block():
+    got: list[int] = []
+    old = {s: signal.signal(s, lambda signum, _f: got.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with signals_held():
+            for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGTERM):
+                os.kill(os.getpid(), sig)
+                time.sleep(0.01)
+            assert got == []
+        assert got == [signal.SIGTERM, signal.SIGINT]
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
