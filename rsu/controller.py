@@ -694,8 +694,8 @@ class RampController:
         """Nearest non-member ahead in merge-arrival (ETA) order, in the merge stream.
 
         Positions on the ramp and on the mainline are not comparable before the merge, so
-        "ahead" means an earlier kinematic ETA to the merge point (mainline at its speed, ramp
-        vehicles accelerating at a_nominal) than every member's; a vehicle behind a member of
+        "ahead" means an earlier kinematic ETA to the merge point (every vehicle, of either lane,
+        accelerating at a_nominal up to v_desired, or cruising above it) than every member's; a vehicle behind a member of
         its own stream (e.g. a ramp vehicle left to the next group) is never the predecessor.
         """
         cfg = self.cfg

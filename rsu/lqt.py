@@ -27,7 +27,8 @@ of the V recursion). Then (S, V, K, ff) sit at their fixed point for every k, so
 finite-horizon prediction is exactly what the receding-horizon controller (converged gains)
 will do -- the consistency the paper asks for in III-C. `terminal="q"` is eq. 3 literally
 (S_N = C'QC, V_N = C'Q r_N); its gains are time-varying towards the end of the horizon (default
-weights, 20 s: they differ from the converged ones by 0.5 % 10 s before the end, 7 % 5 s before it).
+weights, 20 s, no predecessor: they differ from the converged ones by 0.3-0.5 % 10 s before the end and
+7-8 % 5 s before it; with a predecessor in the cost, by 3 % and 11-12 %).
 """
 
 from __future__ import annotations

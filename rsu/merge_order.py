@@ -92,7 +92,7 @@ class SearchConfig:
     acc_max: float = params.ACC_MAX  # m/s^2
     terminal: str = "dare"  # "dare" | "q"
     a_nominal: float = params.A_NOMINAL  # m/s^2, FCFS ETA of ramp vehicles
-    gap_ref_speed: float = 0.0  # m/s, the gap reference uses max(v_i0, this); 0 = the paper's r
+    gap_ref_speed: float = 0.0  # m/s, the gap reference uses max(v_i0, this); 0 = the paper's r (ControlConfig deploys v_desired)
     progress_weight: float = 0.0  # -, x cruise fuel per m for the distance short of v_desired x horizon; 0 = fuel only
 
     @property

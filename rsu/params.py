@@ -30,8 +30,8 @@ ML_PER_GALLON = 3785.411784  # mL/gal (US)
 M_PER_MILE = 1609.344  # m/mi
 
 # --- IDM (eq. 9-10): Treiber, Hennecke & Helbing (2000), Phys. Rev. E 62, 1805, Table I ----
-# ("highway" set), except v0, which is the paper's desired speed, and a, which is capped by
-# the paper's Acc_max. Used only to predict the ramp leader's ETA.
+# ("highway" set), except v0, which is the paper's desired speed. Used only to predict the ramp
+# leader's ETA (a held leader's command, `hold_accel`, is clipped to the paper's limits).
 IDM_V0 = V_DESIRED  # m/s  desired speed
 IDM_T = 1.6  # s           desired time headway
 IDM_S0 = 2.0  # m          minimum standstill spacing (bumper to bumper)

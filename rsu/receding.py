@@ -163,6 +163,10 @@ def _pairs(members: list[Member], pred: Pred | None) -> list[tuple[int, int, str
         if members[i - 1].origin != members[i].origin:
             out.append((i - 1, i, "cross_lane"))
     if pred is not None:
+        # eq. (3) pairs neighbours in merge order: the predecessor leads members[0] only. Before the
+        # merge, its own-lane follower (when members[0] is of the other lane) is kept off it by the
+        # safety filter, which watches each member's nearest same-lane leader; as a tracker constraint
+        # too, that pair made Scenario 2 less safe (README, "RSU decision time").
         out.append((-1, 0, "same_lane" if pred.origin == members[0].origin else "predecessor"))
     return out
 
@@ -366,8 +370,8 @@ class GroupTracker:
     def _lead_decision(self, s: np.ndarray, pred: Pred | None) -> bool:
         if pred is None:
             return False
-        front = int(np.argmax(s))
-        return lead_in_range(pred.s - pred.length - s[front], self.members[0].v0, self.cfg, self._lead_on)
+        front = int(np.argmax(s))  # the furthest downstream, as the merge-order search takes it
+        return lead_in_range(pred.s - pred.length - s[front], self.members[front].v0, self.cfg, self._lead_on)
 
     def _measured(self, t: float, s: np.ndarray, pred: Pred | None) -> list[object]:
         out = []

@@ -309,3 +309,25 @@ def test_a_predecessor_beyond_the_lead_range_is_not_in_the_scored_plan():
             np.testing.assert_array_equal(dec.predicted_s[vid], alone.predicted_s[vid])
     near, formed = _first_decision(veh, 150.0)
     assert formed.predecessor == "p" and near.chosen_fuel_ml != alone.chosen_fuel_ml
+
+
+def test_the_tracker_takes_the_predecessor_into_its_cost_exactly_when_the_search_scored_it():
+    """receding.lead_in_range is applied with the v0 of the group's furthest-downstream member by
+    both (III-C: one cost for prediction and control), also when that member is not the first in
+    merge order and the two v0 differ (above v_desired, where the gap reference is not floored).
+    Oracle: the rule written out, Gap_ref(v0_front) + lead_range_s x v_desired."""
+    from rsu.merge_order import gap_reference
+    from rsu.receding import GroupTracker, Member, Pred
+
+    ctl = RampController()
+    tc = ctl._tcfg
+    m1 = VehicleObs("m1", "main", -60.0, 35.0, 0.0, 0, 0.0)  # the front, v0 35 m/s
+    r1 = VehicleObs("r1", "ramp", -200.0, 15.0, 0.0, 0, 0.0)  # first in merge order, v0 15 m/s
+    v0 = {"m1": 35.0, "r1": 15.0}
+    rng = float(gap_reference(35.0, tc.search)) + tc.lead_range_s * tc.search.v_desired
+    for gap in (rng - 20.0, rng - 1.0, rng + 1.0, rng + 50.0):
+        p = VehicleObs("p", "main", m1.s + 5.0 + gap, 30.0, 0.0, 0, 0.0)
+        scored = ctl._scored_predecessor(p, [m1, r1], v0) is not None
+        tr = GroupTracker(1, [Member("r1", "ramp", 5.0, 15.0), Member("m1", "main", 5.0, 35.0)], tc)
+        driven = tr._lead_decision(np.array([r1.s, m1.s]), Pred("p", "main", p.s, p.v, 5.0))
+        assert scored == driven == (gap < rng), gap
