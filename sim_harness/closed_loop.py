@@ -122,6 +122,9 @@ def check_control_options(o: dict) -> None:
         if not argv or shutil.which(argv[0]) is None:
             raise UserError("--opt pool_cmd", "a command whose program exists here (on PATH, or a path to an "
                             "executable)", argv[0] if argv else o["pool_cmd"])
+    for key in ("kill_agent_at", "freeze_agent_at", "kill_rsu_at", "restart_rsu_after"):  # -1: off (the default)
+        if key in o and not (o[key] == -1.0 or (math.isfinite(o[key]) and o[key] >= 0)):
+            raise UserError(f"--opt {key}", "a sim time >= 0 s, or -1 for off", o[key])
     if o.get("restart_rsu_after", -1.0) >= 0 and o.get("kill_rsu_at", -1.0) < 0:
         raise UserError("--opt restart_rsu_after", "kill_rsu_at >= 0 as well (it restarts a killed RSU)",
                         f"kill_rsu_at={o.get('kill_rsu_at')}")

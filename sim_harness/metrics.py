@@ -157,13 +157,13 @@ class Metrics:
         sf = self.sc.safety
         self.steps += 1
         self.t = frame.t
-        # vehicles that left during this step: rest of the route, the step's dt and fuel
+        # vehicles that left during this step: rest of the route and the step's fuel (its time was
+        # counted when the vehicle first appeared: SUMO's depart is the start of its insertion step)
         if events.arrived:
             ai = np.fromiter((self._idx(v) for v in events.arrived), np.int64, len(events.arrived))
             seen = ~np.isnan(self.last_s[ai])
             ai = ai[seen]
             self.dist[ai] += np.maximum(self.s_end - self.last_s[ai], 0.0)
-            self.time[ai] += dt
             self.fuel8_ml[ai] += self.last_rate8[ai] * dt
             self.fuel_sumo_mg[ai] += self.last_rate_sumo[ai] * dt
             self.arrive_t[ai] = frame.t
@@ -183,7 +183,7 @@ class Metrics:
         old = ~new
         io = i[old]
         self.dist[io] += np.maximum(s[old] - self.last_s[io], 0.0)
-        self.time[io] += dt
+        self.time[i] += dt  # a step per frame present: a trip still on the road at the end is SUMO's duration too
         rate8 = np.asarray(self.fuel_rate(v, a), dtype=float)
         rate_sumo = frame.fuel_sumo_mg_s
         self.fuel8_ml[io] += rate8[old] * dt

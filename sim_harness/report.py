@@ -312,6 +312,9 @@ def build_report(col: Collected, paper: dict | None = None) -> str:
     return "\n".join(L)
 
 
+DEFAULT_OUT = "runs/report.md"
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "report",
@@ -321,7 +324,7 @@ def register(subparsers) -> None:
         "paper's numbers and headline gains. Several seeds per cell: mean ± 95 % CI.",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories, or folders holding them")
-    p.add_argument("--out", default="runs/report.md", metavar="FILE.md", help="markdown file to write (default runs/report.md)")
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="FILE.md", help=f"markdown file to write (default {DEFAULT_OUT})")
     p.set_defaults(func=main)
 
 
@@ -334,7 +337,8 @@ def main(args: argparse.Namespace) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(text)
     except OSError as exc:
-        raise UserError("--out", "a .md file that can be created and written", f"{out}: {exc.strerror}") from None
+        where = "" if args.out != DEFAULT_OUT else " (the default; pass --out to write elsewhere)"
+        raise UserError("--out", f"a .md file that can be created and written{where}", f"{out}: {exc.strerror}") from None
     print(text)
     print(f"written to {out}")
     return 0

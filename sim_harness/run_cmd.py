@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 import tomllib
 from pathlib import Path
@@ -22,7 +23,7 @@ from messages.errors import SEED_MAX, UserError, is_seed
 
 from .scenario import BUILTIN, load_scenario
 from .strategies import STRATEGIES, add_strategy_arguments
-from .sumo import STEP_MIN_S
+from .sumo import STEP_MIN_S, STEP_RULE, step_ok
 
 
 def _float(name: str, text: str, *, lo: float | None = None, hi: float | None = None, strict: bool = True) -> float:
@@ -96,6 +97,8 @@ def main(args: argparse.Namespace) -> int:
     if not is_seed(seed):
         raise UserError("--seed", f"an integer 0 .. {SEED_MAX}", args.seed)
     step = _float("--step", args.step, lo=STEP_MIN_S, hi=1.0, strict=False)
+    if not step_ok(step):
+        raise UserError("--step", STEP_RULE, args.step)
     duration = scenario.total_s
     if args.duration is not None:
         duration = _float("--duration", args.duration, lo=0.0)
@@ -104,7 +107,9 @@ def main(args: argparse.Namespace) -> int:
         scenario = scenario.with_duration(duration, scale=args.scale_phases)
     elif args.scale_phases:
         raise UserError("--scale-phases", "to be used with --duration")
-    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}_{args.strategy}_s{seed}"
+    if args.out is not None and not args.out.strip():
+        raise UserError("--out", "a directory path (omit --out for runs/SCENARIO_STRATEGY_sSEED)", repr(args.out))
+    out = Path(args.out) if args.out is not None else Path("runs") / f"{scenario.name}_{args.strategy}_s{seed}"
     if out.exists() and not out.is_dir():
         raise UserError("--out", "a directory (new or existing)", str(out))
     summary = run_scenario(
@@ -119,5 +124,5 @@ def main(args: argparse.Namespace) -> int:
     if summary["run"]["partial"]:
         print(f"ecoramp: run interrupted at t = {summary['run']['simulated_s']:.1f} s; partial results in {out} "
               "(summary.json run.partial = true)", file=sys.stderr)
-        return 130
+        return 128 + signal.Signals[summary["run"]["stopped_by"] or "SIGINT"]  # the shell's convention
     return 0

@@ -33,7 +33,7 @@ from . import tomlw
 from .metrics import M_PER_MILE, TIMESERIES_COLUMNS, VEHICLE_COLUMNS, Metrics
 from .scenario import Scenario
 from .strategies import RunContext, load_strategy, resolve_options
-from .sumo import STEP_MIN_S, sumo_version
+from .sumo import STEP_RULE, step_ok, sumo_version
 from .world import ROUTES_FILE, SUMO_ERROR_LOG_FILE, SUMO_LOG_FILE, TRAJECTORY_FILE, TRIPINFO_FILE, World
 
 OUTPUT_FILES = (
@@ -166,10 +166,15 @@ def format_table(summary: dict) -> str:
         lines.append(f"{label:10s}{f(g['mobility_mph']):>16s}{f(g['fuel_mpg']):>12s}{f(g['vmt_mi']):>10s}"
                      f"{f(g['vht_h'], '{:7.2f}'):>9s}{f(g['sumo_fuel_mpg']):>10s}{g['vehicles']:>6d}")
     mg = s["min_gap_m"]
-    lines.append(f"safety: {s['collisions']} collisions, {s['gap_violations']} Gap_min violations, "
+    # the zone test covers every vehicle; under control is the paper's constraint on the controlled strings
+    gaps = f"Gap_min episodes {s['gap_violations']} in the zones"
+    if "control" in summary:  # (the RSU's strategies)
+        gaps += (f", {s['gap_violations_controlled']} under RSU control ({s['gap_violation_controlled_s']:.1f} s; "
+                 f"{s['gap_inherited_controlled']} short when control began)")
+    lines.append(f"safety: {s['collisions']} collisions, {gaps}, "
                  f"min gap {mg:.1f} m, {s['ttc_events']} TTC<{s['definitions']['ttc_threshold_s']:g}s events, "
                  f"{s['teleports']} teleports" if mg is not None else
-                 f"safety: {s['collisions']} collisions, {s['gap_violations']} Gap_min violations, {s['teleports']} teleports")
+                 f"safety: {s['collisions']} collisions, {gaps}, {s['teleports']} teleports")
     lines.append(f"ramp: throughput {rp['throughput_veh_h']:.0f} veh/h, max queue {rp['queue_max_veh']} veh "
                  f"({rp['queue_max_m']:.0f} m); insertion: mean delay {dm.get('mean_insert_delay_s', 0):.1f} s, "
                  f"{dm.get('waiting_at_end', 0)} waiting at end")
@@ -207,8 +212,8 @@ def run_scenario(
     duration = float(duration_s if duration_s is not None else scenario.total_s)
     if not duration > 0:
         raise UserError("--duration", "a positive number of seconds", duration_s)
-    if not STEP_MIN_S <= step_s <= 1.0:
-        raise UserError("--step", f"a step in [{STEP_MIN_S:g}, 1] s (SUMO's shortest is {STEP_MIN_S:g} s)", step_s)
+    if not step_ok(step_s):
+        raise UserError("--step", STEP_RULE, step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
     writable_dir(out_dir)  # before anything of a previous run is removed
@@ -235,6 +240,7 @@ def run_scenario(
         progress = sys.stderr.isatty()
     wall0 = time.perf_counter()
     partial = False
+    stopped_by: str | None = None  # the signal that stopped the run early
     error: BaseException | None = None
     world = World(scenario, seed, step_s, out_dir, list(sumo_extra), duration_s=duration)
     metrics = Metrics(scenario, world.network, world.demand, world.dt)
@@ -276,8 +282,9 @@ def run_scenario(
                 recorder.log_step(world, strat)
             if bar is not None and k % 10 == 9:
                 bar.update(10)
-    except (KeyboardInterrupt, _Terminate):
+    except (KeyboardInterrupt, _Terminate) as exc:
         partial = True
+        stopped_by = "SIGTERM" if isinstance(exc, _Terminate) else "SIGINT"
     except BaseException as exc:  # still write what we have, then re-raise
         partial = True
         error = exc
@@ -316,6 +323,7 @@ def run_scenario(
             "wall_s": wall,
             "wall_per_sim_s": wall / metrics.t if metrics.t > 0 else None,
             "partial": partial,
+            "stopped_by": stopped_by,
             "run_id": run_id,
             "sumo_version": sumo_version(),
             "out_dir": str(out_dir),

@@ -67,12 +67,12 @@ from typing import Any
 
 import numpy as np
 
-from messages.errors import SEED_MAX, UserError, is_seed, read_utf8
+from messages.errors import SEED_MAX, UserError, is_seed, read_utf8, writable_dir
 from messages.impairment import JITTER_DISTS, LOSS_MODELS
 from messages.schema import CMD_VALIDITY_MAX_S
 
 from .interrupts import signals_held
-from .sumo import STEP_MIN_S
+from .sumo import STEP_MIN_S, STEP_RULE, step_ok
 
 # part of every run key: bump when the meaning of a resolved config changes, or what a run of it does
 # (2: under RSU control includes fallback steps -- metric and lane discipline -- so impaired runs differ)
@@ -149,10 +149,16 @@ PLOT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_id
                 "gap_violation_controlled_s", "gap_violation_s", "collisions", "min_time_headway_s",
                 "cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms", "bsm_delivered_ratio",
                 "cmd_delivered_ratio", "fallback_share")
-REPORT_METRICS = ("mobility_mph", "fuel_mpg", "mobility_vs_ideal_pct", "fuel_vs_ideal_pct", "gap_violations_controlled",
-                  "gap_violation_controlled_s", "gap_violation_s", "collisions", "min_time_headway_s",
-                  "cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms", "bsm_delivered_ratio",
-                  "cmd_delivered_ratio", "fallback_share")
+# report.md's Aggregate table: metric -> column header (one mapping, so the two cannot part)
+REPORT_HEADS = {
+    "mobility_mph": "mobility mph", "fuel_mpg": "mpg", "mobility_vs_ideal_pct": "Δ mobility vs ideal %",
+    "fuel_vs_ideal_pct": "Δ mpg vs ideal %", "gap_violations_controlled": "Gap_min episodes (ctrl)",
+    "gap_violation_controlled_s": "Gap_min s (ctrl)", "gap_violation_s": "Gap_min s (zones)",
+    "collisions": "collisions", "min_time_headway_s": "min headway s", "cmd_age_p50_ms": "cmd age p50 ms",
+    "cmd_age_p99_ms": "cmd age p99 ms", "aoi_p50_ms": "AoI p50 ms", "aoi_p99_ms": "AoI p99 ms",
+    "bsm_delivered_ratio": "BSM delivered", "cmd_delivered_ratio": "cmd delivered", "fallback_share": "fallback share",
+}
+REPORT_METRICS = tuple(REPORT_HEADS)
 PARAM_COLUMNS = (*LINK_OPTIONS, *CONTROL_KEYS, "placement", "clock")
 SYMMETRIC_COLUMNS = ("latency_ms", "jitter_ms", "loss_rate", "burst_len")  # set when both links agree
 CRITERIA = ("gap", "collision", "mobility", "fuel")  # the critical-value rule (issue 7)
@@ -290,6 +296,8 @@ def parse_study(text: str, path: Path) -> Study:
     if not isinstance(scale, bool):
         raise UserError("study.scale_phases", "true or false", scale)
     step = _number("study.step_s", st.get("step_s", 0.1), STEP_MIN_S, 1.0)
+    if not step_ok(step):
+        raise UserError("study.step_s", STEP_RULE, step)
     if "duration_s" not in st and scale:
         raise UserError("study.scale_phases", "to be used with study.duration_s", scale)
     duration = _number("study.duration_s", st["duration_s"], step) if "duration_s" in st else None
@@ -1277,7 +1285,8 @@ def make_plots(study: Study, runs: list[RunSpec], rows: list[dict], out: Path) -
                 target.set_title(METRICS[met] if target is ax else met, fontsize=10 if target is ax else 9)
                 target.set_xlabel(_plot_axis_label(axis), fontsize=9 if target is ax else 8)
                 target.grid(True, alpha=0.3)
-            ax.legend(fontsize=7, loc="best")
+            if ax.get_legend_handles_labels()[0]:  # (an interrupted study may have nothing to plot yet)
+                ax.legend(fontsize=7, loc="best")
             fig.suptitle(f"study {study.name} / sweep '{grid}' ({scen}, {study.duration_s:g} s, "
                          f"{len(study.seeds)} seeds, mean and 95 % CI)", fontsize=9)
             fig.tight_layout()
@@ -1457,8 +1466,7 @@ def write_report(study: Study, runs: list[RunSpec], rows: list[dict], aggs: list
           "Percentile columns (p50, p99) are the mean of each seed's own percentile, not a percentile of the pooled "
           "runs. Command age counts commanded steps only: with fallback on, a command older than the timeout is not "
           "applied, so its p99 stops at `cmd_timeout_s`, and it is n/a when no command is ever fresh.", ""]
-    heads_m = ["mobility mph", "mpg", "Δ mobility vs ideal %", "Δ mpg vs ideal %", "Gap_min viol. (ctrl)", "collisions", "min headway s", "cmd age p50 ms",
-               "cmd age p99 ms", "AoI p50 ms", "AoI p99 ms", "BSM delivered", "cmd delivered", "fallback share"]
+    heads_m = list(REPORT_HEADS.values())
     L += ["| scenario | strategy | configuration | n | " + " | ".join(heads_m) + " |", "|---" * (4 + len(heads_m)) + "|"]
     for a in aggs:
         vals = [_pm(a, m, 1 if m in ("cmd_age_p50_ms", "cmd_age_p99_ms", "aoi_p50_ms", "aoi_p99_ms") else 2)
@@ -1555,7 +1563,9 @@ def main(args: argparse.Namespace) -> int:
         if workers > cores:
             raise UserError("--workers", f"at most {cores} (the CPU cores available; each run needs about one)",
                             workers)
-    out = Path(args.out) if args.out else Path("runs") / f"study-{study.name}"
+    if args.out is not None and not args.out.strip():
+        raise UserError("--out", "a directory path (omit --out for runs/study-NAME)", repr(args.out))
+    out = Path(args.out) if args.out is not None else Path("runs") / f"study-{study.name}"
     if args.dry_run:
         per = {}
         for r in runs:
@@ -1567,7 +1577,7 @@ def main(args: argparse.Namespace) -> int:
         raise UserError("--out", "a directory", str(out))
     if out.is_dir() and any(out.iterdir()) and not args.resume:
         raise UserError("--out", "a new or empty directory (pass --resume to continue the study in it)", str(out))
-    out.mkdir(parents=True, exist_ok=True)
+    writable_dir(out)
     _write_plan(study, runs, out)
     progress = "off" if args.no_progress else "bar" if sys.stderr.isatty() else "lines"
     t0 = time.monotonic()

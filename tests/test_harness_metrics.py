@@ -52,7 +52,8 @@ def test_completed_trips_match_tripinfo(run120):
 
 def test_totals_match_the_truth_file(run120):
     """VMT/VHT/fuel of every vehicle, recomputed from trajectories.parquet (all vehicles,
-    including those still in the network at the end)."""
+    including those still in the network at the end); VHT also against SUMO's own durations, the
+    trips still on the road at the end included (a step short each, before)."""
     out, summary = run120
     t = pq.read_table(out / "trajectories.parquet")
     vid = np.asarray(t.column("vid").to_pylist())
@@ -66,11 +67,10 @@ def test_totals_match_the_truth_file(run120):
     for name in np.unique(vid):
         k = np.flatnonzero(vid == name)
         d = s[k[-1]] - s[k[0]]
-        tm = (k.size - 1) * dt
+        tm = k.size * dt  # a step per row: the first one is its insertion step
         f = float(np.sum(fuel_mod.fuel_rate(v[k[1:]], a[k[1:]]))) * dt
         if name in arrived:  # the step in which it left: rest of the route at its last rate
             d += s_end - s[k[-1]]
-            tm += dt
             f += float(fuel_mod.fuel_rate(v[k[-1]], a[k[-1]])) * dt
         dist += d
         time += tm
@@ -78,6 +78,9 @@ def test_totals_match_the_truth_file(run120):
     m = summary["metrics"]["overall"]
     assert m["vmt_mi"] == pytest.approx(dist / 1609.344, rel=1e-9)
     assert m["vht_h"] == pytest.approx(time / 3600.0, rel=1e-9)
+    trips = list(ET.parse(out / "tripinfo.xml").getroot().iter("tripinfo"))
+    assert len(trips) == np.unique(vid).size > len(arrived)  # unfinished trips are in it too
+    assert m["vht_h"] == pytest.approx(sum(float(tr.get("duration")) for tr in trips) / 3600.0, rel=1e-9)
     assert m["fuel_gal"] == pytest.approx(fuel / 3785.411784, rel=1e-9)
     assert m["mobility_mph"] == pytest.approx(m["vmt_mi"] / m["vht_h"])
     assert m["fuel_mpg"] == pytest.approx(m["vmt_mi"] / m["fuel_gal"])

@@ -324,9 +324,9 @@ def test_ctrl_c_mid_run_leaves_a_complete_file(tmp_path, sig):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert proc.returncode == 130, err[-3000:]
+    assert proc.returncode == 128 + sig, err[-3000:]  # the shell's convention: 130 for SIGINT, 143 for SIGTERM
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["run"]["partial"] is True
+    assert summary["run"]["partial"] is True and summary["run"]["stopped_by"] == sig.name
     n = summary["run"]["steps"]
     assert len(seen) <= n < 9000
     path = out / "recording.rrd"

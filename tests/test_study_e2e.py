@@ -115,6 +115,34 @@ def test_every_output_file(resumed):
     assert "![scenario1__sweep__overview__vs_latency_ms](plots/scenario1__sweep__overview__vs_latency_ms.png)" in report
 
 
+
+def test_report_aggregate_table_has_each_value_under_its_header(resumed):
+    """Each cell of report.md's Aggregate table sits under its own header, with the mean that
+    aggregate.csv has for that metric (the headers once missed two metrics and shifted the rest)."""
+    out = resumed["out"]
+    with open(out / "aggregate.csv", newline="") as fh:
+        agg = {(r["scenario"], r["strategy"], r["config"]): r for r in csv.DictReader(fh)}
+    lines = (out / "report.md").read_text().split("## Aggregate", 1)[1].splitlines()
+    rows = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in lines if ln.startswith("| ")]
+    head, body = rows[0], rows[1:]
+    assert body and all(len(r) == len(head) for r in body), (head, body)
+    percent = {"fallback share": "fallback_share", "BSM delivered": "bsm_delivered_ratio",
+               "cmd delivered": "cmd_delivered_ratio"}
+    plain = {"mobility mph": "mobility_mph", "mpg": "fuel_mpg", "min headway s": "min_time_headway_s",
+             "Gap_min s (zones)": "gap_violation_s", "Gap_min s (ctrl)": "gap_violation_controlled_s",
+             "collisions": "collisions", "cmd age p99 ms": "cmd_age_p99_ms"}
+    assert set(percent) | set(plain) <= set(head)
+    for r in body:
+        cell = dict(zip(head, r))
+        a = agg[(cell["scenario"], cell["strategy"], cell["configuration"])]
+        for h, met in {**percent, **plain}.items():
+            want = a[f"{met}_mean"]
+            if want == "":
+                assert cell[h] == "n/a", (h, cell[h])
+                continue
+            got = float(cell[h].split()[0]) / (100.0 if h in percent else 1.0)
+            assert got == pytest.approx(float(want), abs=0.051 if h in percent or "ms" in h else 0.0051), (h, cell[h], want)
+
 def test_results_agree_with_each_runs_summary(resumed):
     out = resumed["out"]
     rows = pq.read_table(out / "results.parquet").to_pylist()

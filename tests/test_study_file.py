@@ -229,3 +229,19 @@ def test_shipped_studies_parse(tmp_path):
     loss = {r.options["uplink_loss_rate"] for r in plan(full) if r.strategy == "optimal_control"}
     assert min(lat) == 0 and max(lat) == 500
     assert min(loss) == 0 and max(loss) == 0.5
+
+
+@pytest.mark.parametrize("out", ["/sys/kernel/ecoramp-study", ""], ids=["unwritable", "empty"])
+def test_an_out_dir_that_cannot_be_used_is_one_line(tmp_path, capsys, out):
+    """(Unwritable: a traceback before; empty: silently the default directory.) Sysfs refuses even root."""
+    p = tmp_path / "s.toml"
+    p.write_text(BASE)
+    assert cli.main(["study", str(p), "--out", out]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ecoramp: error: --out: expected a directory"), err
+
+
+def test_a_step_that_does_not_divide_a_second_is_named(tmp_path):
+    with pytest.raises(UserError) as ei:
+        _study(BASE.replace("[study]", "[study]\nstep_s = 0.07"), tmp_path)
+    assert str(ei.value).startswith("study.step_s: expected a step in") and "divides 1 s" in str(ei.value)
