@@ -431,6 +431,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self._start_rsu()
         self.spawner = AgentSpawner(o["placement"], self.agent_conf, self.out, workers=o["workers"],
                                     pool_cmd=shlex.split(o["pool_cmd"]) if o["pool_cmd"] else None)
+        self.spawner.start()
 
         self._init_driving(world)
         self._known: set[str] = set()  # every vehicle ever given an agent

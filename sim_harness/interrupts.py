@@ -17,18 +17,33 @@ HELD = (signal.SIGINT, signal.SIGTERM)
 
 @contextmanager
 def signals_held() -> Iterator[None]:
-    """Within the block, SIGINT and SIGTERM are only noted; as it ends, the previous handlers are
-    put back and each noted signal is raised again, once, so they act as if it came just then.
-    Only the main thread has signal handlers; elsewhere this does nothing."""
+    """Within the block, SIGINT and SIGTERM are only noted; as it ends (an exception too), the
+    previous handlers are put back and the noted signals raised again in arrival order, each once,
+    until a handler raises. An ignored signal stays ignored (a child started meanwhile inherits
+    that). Only the main thread has signal handlers; elsewhere this does nothing."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     got: list[int] = []
-    old = {s: signal.signal(s, lambda signum, _frame: got.append(signum)) for s in HELD}
+    old: list[tuple[int, object]] = []
     try:
+        for s in HELD:
+            h = signal.getsignal(s)
+            if h is signal.SIG_IGN or h is None:  # (None: a handler not set from Python: left alone)
+                continue
+            old.append((s, h))
+            signal.signal(s, lambda signum, _frame: got.append(signum))
         yield
     finally:
-        for s, h in old.items():
-            signal.signal(s, signal.SIG_DFL if h is None else h)  # (None: a handler not set from Python)
-    for s in dict.fromkeys(got):
-        signal.raise_signal(s)
+        _restore(old)  # a signal now runs its own handler: one raised while restoring goes on from here
+        for s in dict.fromkeys(got):
+            signal.raise_signal(s)
+
+
+def _restore(old: list[tuple[int, object]]) -> None:
+    """Put the handlers back, every one even if a signal's handler raises on the way."""
+    if old:
+        try:
+            signal.signal(*old[0])
+        finally:
+            _restore(old[1:])

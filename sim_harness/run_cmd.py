@@ -108,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
     elif args.scale_phases:
         raise UserError("--scale-phases", "to be used with --duration")
     if args.out is not None and not args.out.strip():
-        raise UserError("--out", "a directory path (omit --out for runs/SCENARIO_STRATEGY_sSEED)", repr(args.out))
+        raise UserError("--out", "a directory path (omit --out for runs/SCENARIO_STRATEGY_sSEED)", args.out)
     out = Path(args.out) if args.out is not None else Path("runs") / f"{scenario.name}_{args.strategy}_s{seed}"
     if out.exists() and not out.is_dir():
         raise UserError("--out", "a directory (new or existing)", str(out))

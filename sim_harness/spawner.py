@@ -59,12 +59,14 @@ class AgentSpawner:
         self._log = open(self.log_dir / "agents.log", "ab")
         self._custom = bool(pool_cmd)
         self._base = list(pool_cmd) if pool_cmd else [sys.executable, "-m", "vehicle_agent.process"]
-        self.worker_names: list[str] = []
-        if placement == "pooled":
-            for i in range(max(1, workers)):
-                self.worker_names.append(f"w{i}")
-                with signals_held():  # a Ctrl-C in Popen would leave a child we never knew of
-                    self._workers.append(self._popen(["--pool", self.worker_names[-1]]))
+        self.worker_names = [f"w{i}" for i in range(max(1, workers))] if placement == "pooled" else []
+
+    def start(self) -> None:
+        """Start the pool workers (pooled placement). Apart from __init__, so that the caller holds
+        the spawner before any child exists: whatever stops the start, close() then stops them."""
+        for name in self.worker_names[len(self._workers):]:
+            with signals_held():  # a Ctrl-C in Popen would leave a child we never knew of
+                self._workers.append(self._popen(["--pool", name]))
 
     def command(self, extra: list[str]) -> list[str]:
         """The command line of one child (`extra`: `--vid VID` or `--pool NAME`)."""

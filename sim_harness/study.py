@@ -1564,7 +1564,7 @@ def main(args: argparse.Namespace) -> int:
             raise UserError("--workers", f"at most {cores} (the CPU cores available; each run needs about one)",
                             workers)
     if args.out is not None and not args.out.strip():
-        raise UserError("--out", "a directory path (omit --out for runs/study-NAME)", repr(args.out))
+        raise UserError("--out", "a directory path (omit --out for runs/study-NAME)", args.out)
     out = Path(args.out) if args.out is not None else Path("runs") / f"study-{study.name}"
     if args.dry_run:
         per = {}

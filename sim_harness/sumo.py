@@ -17,15 +17,16 @@ from types import ModuleType
 
 _LIBSUMO: ModuleType | None = None
 STEP_MIN_S = 0.001  # s; SUMO refuses a shorter --step-length ("the minimum step-length is 0.001")
-STEP_RULE = f"a step in [{STEP_MIN_S:g}, 1] s that divides 1 s (0.05, 0.1, 0.2, 0.5, 1, ...)"
+STEP_RULE = f"a step in [{STEP_MIN_S:g}, 1] s, whole ms that divide 1 s (0.05, 0.1, 0.2, 0.5, 1, ...)"
 
 
 def step_ok(step_s: float) -> bool:
-    """Whether a SUMO step length is allowed here: the metrics sample every second, on a step."""
+    """Whether a step length is allowed here: SUMO counts time in whole ms, and the metrics sample
+    every second, on a step."""
     if not STEP_MIN_S <= step_s <= 1.0:
         return False
-    n = round(1.0 / step_s)
-    return abs(n * step_s - 1.0) < 1e-9
+    ms = round(step_s * 1000.0)
+    return abs(step_s * 1000.0 - ms) < 1e-6 and 1000 % ms == 0
 
 
 @contextlib.contextmanager

@@ -27,7 +27,8 @@ from sim_harness.scenario import load_scenario, scenario_from_dict
     (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0"], "--step"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0.0002"], ">= 0.001"),  # SUMO's least
     # the per-second samples need a whole number of steps per second (0.07: 10.01 s run for 10 s asked)
-    (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0.07"], "divides 1 s"),
+    (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0.07"], "divide 1 s"),
+    (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0.3333333333333333"], "whole ms"),  # SUMO: 0.333
     (["--scenario", "scenario1", "--strategy", "no_control", "--out", ""], "--out"),  # was: the default
     (["--scenario", "scenario1", "--strategy", "optimal_control", "--opt", "kill_agent_at=-3"], "or -1 for off"),
     (["--scenario", "scenario1", "--strategy", "optimal_control", "--opt", "kill_rsu_at=nan"], "--opt kill_rsu_at"),

@@ -55,12 +55,13 @@ def test_pool_command_config_survives_ssh_style_rejoin_and_resplit(tmp_path, mon
 
 def test_pool_command_that_cannot_start_names_the_option(tmp_path):
     with pytest.raises(UserError) as exc:
-        AgentSpawner("pooled", CONF, tmp_path, workers=1, pool_cmd=[str(tmp_path / "no-such-agent")])
+        AgentSpawner("pooled", CONF, tmp_path, workers=1, pool_cmd=[str(tmp_path / "no-such-agent")]).start()
     assert exc.value.field == "--opt pool_cmd" and "no-such-agent" in str(exc.value)
 
 
 def test_pool_worker_that_exits_at_once_is_a_run_failure(tmp_path):
     sp = AgentSpawner("pooled", CONF, tmp_path, workers=1, pool_cmd=[sys.executable, "-c", "pass"])
+    sp.start()
     try:
         sp._workers[0].wait(timeout=10)
         with pytest.raises(RunFailure) as exc:
@@ -100,7 +101,8 @@ def _raising_handler(signum, _frame):
     raise _Stop(signum)
 
 
-def test_a_ctrl_c_while_an_agent_starts_leaves_it_known_and_it_is_stopped(tmp_path, monkeypatch):
+@pytest.mark.parametrize("placement", ["process", "pooled"])
+def test_a_ctrl_c_while_an_agent_starts_leaves_it_known_and_it_is_stopped(tmp_path, monkeypatch, placement):
     """The signal lands after the fork, before Popen returns (where a real Ctrl-C did land: a run
     counted 6 agents spawned, and one outlived the harness). The spawner must still hold the child,
     so that the run's stop waits for it; the interrupt then goes on as if it came just after."""
@@ -115,12 +117,12 @@ def test_a_ctrl_c_while_an_agent_starts_leaves_it_known_and_it_is_stopped(tmp_pa
         time.sleep(0.05)  # the handler runs here, inside "Popen"
         return p
 
-    sp = AgentSpawner("process", CONF, tmp_path)
+    sp = AgentSpawner(placement, CONF, tmp_path, workers=2)
     monkeypatch.setattr(spawner_mod.subprocess, "Popen", popen_then_ctrl_c)
     old = signal.signal(signal.SIGINT, _raising_handler)
     try:
         with pytest.raises(_Stop):
-            sp.spawn("m000001")
+            sp.spawn("m000001") if placement == "process" else sp.start()  # (a pool worker: its first)
         assert signal.getsignal(signal.SIGINT) is _raising_handler  # put back
     finally:
         signal.signal(signal.SIGINT, old)
@@ -146,3 +148,24 @@ def test_signals_held_raises_each_held_signal_once_after_the_block():
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+
+
+def test_signals_held_keeps_an_ignored_signal_ignored_and_raises_after_an_error_too():
+    """A harness that ignores Ctrl-C must start children that ignore it (they inherit SIG_IGN);
+    a signal noted in a block that then fails is still raised."""
+    got: list[int] = []
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN), signal.signal(signal.SIGTERM, lambda s, _f: got.append(s))
+    try:
+        with signals_held():
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            child = subprocess.run([sys.executable, "-c", "import signal; print(signal.getsignal(signal.SIGINT) == signal.SIG_IGN)"],
+                                   capture_output=True, text=True, timeout=30)
+        assert child.stdout.strip() == "True", child.stdout
+        with pytest.raises(OSError), signals_held():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)
+            raise OSError("Popen failed")
+        assert got == [signal.SIGTERM]
+    finally:
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])

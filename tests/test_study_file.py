@@ -244,4 +244,4 @@ def test_an_out_dir_that_cannot_be_used_is_one_line(tmp_path, capsys, out):
 def test_a_step_that_does_not_divide_a_second_is_named(tmp_path):
     with pytest.raises(UserError) as ei:
         _study(BASE.replace("[study]", "[study]\nstep_s = 0.07"), tmp_path)
-    assert str(ei.value).startswith("study.step_s: expected a step in") and "divides 1 s" in str(ei.value)
+    assert str(ei.value).startswith("study.step_s: expected a step in") and "divide 1 s" in str(ei.value)
