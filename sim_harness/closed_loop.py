@@ -431,7 +431,6 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self._start_rsu()
         self.spawner = AgentSpawner(o["placement"], self.agent_conf, self.out, workers=o["workers"],
                                     pool_cmd=shlex.split(o["pool_cmd"]) if o["pool_cmd"] else None)
-        self.spawner.start()
 
         self._init_driving(world)
         self._known: set[str] = set()  # every vehicle ever given an agent
@@ -446,6 +445,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         # -> the RSU's Tick(act) seen; act: -> all Actions in); the rest (applying the actions, SUMO,
         # metrics, recording) is the harness's own
         self.phase_wall: dict[str, float] = defaultdict(float)
+        self.spawner.start()  # last: close() stops what a Ctrl-C in it leaves
+        self._started = True
 
     def _start_rsu(self, warm_up_budget_s: float | None = None, restart: int = 0) -> None:
         """Start the RSU and wait for its token; `warm_up_budget_s`: its realtime gain-cache budget
@@ -723,7 +724,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     # --- the end ------------------------------------------------------------------------------
     def finish(self, world) -> dict:
         self.close()
-        if not hasattr(self, "spawner"):  # stopped (or failed) while starting up: nothing ran
+        if not getattr(self, "_started", False):  # stopped (or failed) while starting up: nothing ran
             return {"run": {"startup_incomplete": True}}
         # a restarted RSU counts from zero: the site's figures are its processes' together
         restarts = self.counters.get("rsu_restarts", 0)

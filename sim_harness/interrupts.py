@@ -25,25 +25,34 @@ def signals_held() -> Iterator[None]:
         yield
         return
     got: list[int] = []
-    old: list[tuple[int, object]] = []
+    old: dict[int, object] = {}
+    held = True
+
+    def handler(signum, frame):
+        if held:
+            got.append(signum)
+        else:  # (the block has ended, but a signal came before this handler was replaced)
+            _forward(old[signum], signum, frame)
+
     try:
         for s in HELD:
             h = signal.getsignal(s)
             if h is signal.SIG_IGN or h is None:  # (None: a handler not set from Python: left alone)
                 continue
-            old.append((s, h))
-            signal.signal(s, lambda signum, _frame: got.append(signum))
+            old[s] = h
+            signal.signal(s, handler)
         yield
     finally:
-        _restore(old)  # a signal now runs its own handler: one raised while restoring goes on from here
+        held = False  # a handler that raises while they are put back leaves `handler`, which forwards
+        for s, h in old.items():
+            signal.signal(s, h)
         for s in dict.fromkeys(got):
             signal.raise_signal(s)
 
 
-def _restore(old: list[tuple[int, object]]) -> None:
-    """Put the handlers back, every one even if a signal's handler raises on the way."""
-    if old:
-        try:
-            signal.signal(*old[0])
-        finally:
-            _restore(old[1:])
+def _forward(h, signum: int, frame) -> None:
+    if h is signal.SIG_DFL:
+        signal.signal(signum, signal.SIG_DFL)
+        signal.raise_signal(signum)
+    else:
+        h(signum, frame)

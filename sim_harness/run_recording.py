@@ -38,7 +38,6 @@ import signal
 import struct
 import subprocess
 import sys
-import threading
 import time
 from collections import deque
 from contextlib import contextmanager
@@ -51,6 +50,7 @@ import numpy as np
 from messages.errors import RunFailure
 
 from .demand import ORIGIN_MAIN
+from .interrupts import signals_held
 from .network import E_MAIN_ACC, E_MAIN_DOWN, E_MAIN_UP, E_RAMP, E_RAMP_END
 
 RECORDING_FILE = "recording.rrd"
@@ -245,30 +245,6 @@ def _child_exception(report: tuple) -> BaseException:
 
 
 @contextmanager
-def _signals_held():
-    """Delay SIGINT/SIGTERM handlers (they raise) until the block is done: a write to the pipe
-    must not be torn between os.writev returning and the backlog being advanced."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-    # a handler installed outside Python (getsignal None) could not be restored: leave it alone
-    held = [s for s in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(s) is not None]
-    old = {s: signal.signal(s, lambda signum, _frame: caught.append(signum)) for s in held}
-    try:
-        yield
-    finally:
-        for s, handler in old.items():
-            signal.signal(s, handler)
-        if caught:
-            handler = old[caught[0]]
-            if callable(handler):
-                handler(caught[0], None)
-            elif handler != signal.SIG_IGN:
-                signal.raise_signal(caught[0])
-
-
-@contextmanager
 def _interrupts_blocked():
     """SIGINT and SIGTERM blocked in this thread (the one that forks) while the writer is started:
     the mask survives fork and exec, so the child never takes them, from its first instruction on.
@@ -390,7 +366,7 @@ class RunRecorder:
 
     def _pump(self, block: bool) -> None:
         """Write the backlog; without `block`, only what the pipe takes now."""
-        with _signals_held():
+        with signals_held():  # a write to the pipe must not be torn between writev and the backlog's advance
             while self._backlog:
                 if block:
                     r, w, _ = select.select([self._status], [self._fd], [], WRITER_TIMEOUT_S)

@@ -134,6 +134,34 @@ def _sessions_alive(sid: int) -> list[int]:
     return pids
 
 
+_CTRL_C_IN_WORKER_START = """
+import os, signal, sys
+from sim_harness import spawner
+from sim_harness.cli import main
+real = spawner.subprocess.Popen
+class Popen(real):  # a Ctrl-C right after the first pool worker's fork
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        if "--pool" in a[0] and self.args[-1] == "w0":
+            os.kill(os.getpid(), signal.SIGINT)
+spawner.subprocess.Popen = Popen
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_ctrl_c_while_the_pool_workers_start_is_a_clean_stop(tmp_path):
+    """The signal is held while the worker starts and raised after: the run stops as interrupted
+    (exit 130, startup_incomplete), not with a traceback, and the worker is stopped with the rest."""
+    cmd = [sys.executable, "-c", _CTRL_C_IN_WORKER_START, "run", "--scenario", "scenario1", "--strategy",
+           "optimal_control", "--opt", "placement=pooled", "--duration", "30", "--no-record", "--out", str(tmp_path)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, text=True)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err[-2000:]
+    time.sleep(0.5)
+    assert _sessions_alive(p.pid) == [], "a process of the run survived"
+    run = json.loads((tmp_path / "summary.json").read_text())["run"]
+    assert run["partial"] is True and run["startup_incomplete"] is True and "error" not in run, run
+
 def test_ctrl_c_stops_every_process_and_frees_the_port(tmp_path):
     cmd = [*ECORAMP, "run", "--scenario", "scenario1", "--strategy", "optimal_control", "--duration", "600",
            "--out", str(tmp_path)]
