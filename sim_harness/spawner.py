@@ -85,6 +85,8 @@ class AgentSpawner:
             raise
 
     def spawn(self, vid: str) -> None:
+        if self.placement == "pooled" and not self._workers:
+            raise RuntimeError("AgentSpawner.spawn: the pool workers are not started (call start() first)")
         self.spawned += 1
         if self.placement == "process":
             with signals_held():  # a Ctrl-C in Popen would leave a child we never knew of

@@ -61,6 +61,8 @@ def test_pool_command_that_cannot_start_names_the_option(tmp_path):
 
 def test_pool_worker_that_exits_at_once_is_a_run_failure(tmp_path):
     sp = AgentSpawner("pooled", CONF, tmp_path, workers=1, pool_cmd=[sys.executable, "-c", "pass"])
+    with pytest.raises(RuntimeError, match="start"):
+        sp.spawn("m000001")  # before the workers are started
     sp.start()
     try:
         sp._workers[0].wait(timeout=10)
