@@ -23,7 +23,7 @@ from messages.errors import SEED_MAX, UserError, is_seed
 
 from .scenario import BUILTIN, load_scenario
 from .strategies import STRATEGIES, add_strategy_arguments
-from .sumo import STEP_MIN_S, STEP_RULE, step_ok
+from .sumo import STEP_MIN_S
 
 
 def _float(name: str, text: str, *, lo: float | None = None, hi: float | None = None, strict: bool = True) -> float:
@@ -96,9 +96,7 @@ def main(args: argparse.Namespace) -> int:
         seed = None
     if not is_seed(seed):
         raise UserError("--seed", f"an integer 0 .. {SEED_MAX}", args.seed)
-    step = _float("--step", args.step, lo=STEP_MIN_S, hi=1.0, strict=False)
-    if not step_ok(step):
-        raise UserError("--step", STEP_RULE, args.step)
+    step = _float("--step", args.step, lo=STEP_MIN_S, hi=1.0, strict=False)  # (run_scenario checks step_ok)
     duration = scenario.total_s
     if args.duration is not None:
         duration = _float("--duration", args.duration, lo=0.0)

@@ -714,22 +714,23 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
 
     old_term = signal.signal(signal.SIGTERM, _on_term)  # SIGTERM stops the study like Ctrl-C
     queue = list(todo)
-    spawning: tuple[RunSpec, Any] | None = None  # a worker being started (Ctrl-C then must not orphan it)
-    proc: subprocess.Popen | None = None
     try:
         while queue or running:
             while queue and len(running) < workers:
                 run = queue.pop(0)
                 d = out / "runs" / run.label
                 _write_run_json(study, run, d)
-                log = open(d / "worker.log", "ab")
-                spawning, proc = (run, log), None
-                with signals_held():  # a Ctrl-C in Popen would leave a run, in its own session, we never knew of
-                    proc = subprocess.Popen([sys.executable, "-m", "sim_harness.study", "--run-dir", str(d)],
-                                            stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT,
-                                            env=_child_env(), start_new_session=True)
+                # a Ctrl-C between Popen and `running` would leave a run, in its own session, we never knew of
+                with signals_held():
+                    log = open(d / "worker.log", "ab")
+                    try:
+                        proc = subprocess.Popen([sys.executable, "-m", "sim_harness.study", "--run-dir", str(d)],
+                                                stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT,
+                                                env=_child_env(), start_new_session=True)
+                    except BaseException:
+                        log.close()
+                        raise
                     running.append(_Child(run, proc, time.monotonic(), log))
-                spawning = None
                 journal.write("start", run, pid=proc.pid)
             time.sleep(POLL_S)
             for ch in list(running):
@@ -756,11 +757,6 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
                           f"({time.monotonic() - ch.t0:.0f} s)", file=sys.stderr, flush=True)
     except KeyboardInterrupt:
         interrupted = True
-        if spawning is not None:
-            if proc is not None and all(ch.proc is not proc for ch in running):
-                running.append(_Child(spawning[0], proc, time.monotonic(), spawning[1]))  # no orphan
-            elif proc is None:
-                spawning[1].close()
         for ch in running:
             ch.terminated = "interrupt"
         _stop_all(running)

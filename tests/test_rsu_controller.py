@@ -315,8 +315,8 @@ def test_the_tracker_takes_the_predecessor_into_its_cost_exactly_when_the_search
     """receding.lead_in_range is applied with the v0 of the group's furthest-downstream member by
     both (III-C: one cost for prediction and control), also when that member is not the first in
     merge order and the two v0 differ (above v_desired, where the gap reference is not floored).
-    Oracle: the rule written out, Gap_ref(v0_front) + lead_range_s x v_desired."""
-    from rsu.merge_order import gap_reference
+    Oracle: the rule written out, Gap_ref(v0_front) + lead_range_s x v_desired, with
+    Gap_ref(v) = (1 + margin) x 2 s x max(v, gap_ref_speed)."""
     from rsu.receding import GroupTracker, Member, Pred
 
     ctl = RampController()
@@ -324,7 +324,9 @@ def test_the_tracker_takes_the_predecessor_into_its_cost_exactly_when_the_search
     m1 = VehicleObs("m1", "main", -60.0, 35.0, 0.0, 0, 0.0)  # the front, v0 35 m/s
     r1 = VehicleObs("r1", "ramp", -200.0, 15.0, 0.0, 0, 0.0)  # first in merge order, v0 15 m/s
     v0 = {"m1": 35.0, "r1": 15.0}
-    rng = float(gap_reference(35.0, tc.search)) + tc.lead_range_s * tc.search.v_desired
+    sc = tc.search
+    assert sc.gap_ref_speed < 35.0 and sc.gap_headway == 2.0
+    rng = (1.0 + sc.gap_ref_margin) * 2.0 * 35.0 + tc.lead_range_s * sc.v_desired
     for gap in (rng - 20.0, rng - 1.0, rng + 1.0, rng + 50.0):
         p = VehicleObs("p", "main", m1.s + 5.0 + gap, 30.0, 0.0, 0, 0.0)
         scored = ctl._scored_predecessor(p, [m1, r1], v0) is not None
