@@ -4,10 +4,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
 from collections.abc import Callable
+from typing import NoReturn
 
 from messages.errors import UserError
 
@@ -29,6 +31,17 @@ def standalone(name: str, register: Callable[[argparse._SubParsersAction], None]
     except UserError as exc:
         print(f"ecoramp {name}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def exit_process(code: int) -> NoReturn:
+    """End a Zenoh process (agent, RSU) once its sessions are closed and its files written, without
+    the interpreter's teardown. Zenoh's Rust threads may still take the GIL while the interpreter
+    finalizes; CPython ends such a thread with a forced unwind, which aborts when it crosses Rust
+    frames (SIGABRT, "FATAL: exception not rethrown": once in CI, a pool worker that had already
+    written its stats). The recording writer ends the same way (sim_harness.run_recording)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def ignore_terminal_interrupt_if_child() -> None:

@@ -65,5 +65,16 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:
+    """The console script. `agent` and `rsu` are Zenoh processes: they end without the interpreter's
+    teardown, as `python -m vehicle_agent.process` / `rsu.process` do (messages.cli.exit_process)."""
+    code = main()
+    if sys.argv[1:2] in (["agent"], ["rsu"]):
+        from messages.cli import exit_process
+
+        exit_process(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

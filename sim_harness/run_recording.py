@@ -149,10 +149,10 @@ def _replay(rec, meta: list[tuple], floats: np.ndarray, origins: np.ndarray) -> 
             rec.log_v2x(step, t, kind, vid, seq, sent_t, delivered_t, delivered_t is None)
 
 
-# os._exit: the file is complete once the report is sent; interpreter teardown with rerun loaded
+# exit_process: the file is complete once the report is sent; interpreter teardown with rerun loaded
 # costs ~0.1 s more that the harness would wait for
-_BOOT = ("import os, sys; from sim_harness.run_recording import _writer_main; "
-         "code = _writer_main(int(sys.argv[1]), int(sys.argv[2])); sys.stdout.flush(); sys.stderr.flush(); os._exit(code)")
+_BOOT = ("import sys; from messages.cli import exit_process; from sim_harness.run_recording import _writer_main; "
+         "exit_process(_writer_main(int(sys.argv[1]), int(sys.argv[2])))")
 _PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -457,3 +458,26 @@ def test_zenoh_error_text_is_one_line_with_its_place():
            '/root/.cargo/git/checkouts/zenoh-9c5/cc8/commons/zenoh-protocol/src/core/endpoint.rs:615.", '
            'location: Some(Location { line: 1, column: 1 }) }')
     assert _one_line(Exception(raw)) == "Endpoints must be of the form <protocol>/<address>: banana (line 1, column 1)"
+
+
+EXIT_CHILD = """
+import sys, threading
+from messages.cli import exit_process
+from messages.session import Router, open_session
+with Router() as r, open_session("client", [r.endpoint], None, None) as s:
+    got = threading.Event()
+    sub = s.declare_subscriber("ex/k", lambda _sample: got.set())
+    s.put("ex/k", b"1")
+    assert got.wait(10)
+print("buffered, not flushed")
+sys.stderr.write("err too")
+exit_process(3)
+"""
+
+
+def test_exit_process_keeps_the_exit_code_and_the_buffered_output():
+    """Agents and the RSU end with messages.cli.exit_process (no interpreter teardown): output still
+    buffered when it is called reaches a pipe, and the code is the process's exit status."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout to a pipe: block-buffered
+    proc = subprocess.run([sys.executable, "-c", EXIT_CHILD], capture_output=True, text=True, timeout=60, env=env)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (3, "buffered, not flushed\n", "err too")

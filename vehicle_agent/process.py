@@ -15,7 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
-from messages.cli import ignore_terminal_interrupt_if_child, standalone, stop_on_signals
+from messages.cli import exit_process, ignore_terminal_interrupt_if_child, standalone, stop_on_signals
 
 ignore_terminal_interrupt_if_child()  # before the slow imports
 
@@ -176,4 +176,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_process(main())
