@@ -61,7 +61,9 @@ from .strategies import RunContext, Strategy
 
 GUARD_S = 1.0  # s, reaction margin of the on-board collision avoidance and the lane-end hand-over
 MERGE_HEADWAY_S = 0.5  # s, least time headway the merge gate accepts, to its new leader and follower
-PHASE_TIMEOUT_S = 10.0  # s (wall) for one lockstep phase; an agent silent that long is declared dead
+PHASE_TIMEOUT_S = 10.0  # s (wall) for the RSU to answer a lockstep step
+LOCKSTEP_SILENT_S = 5.0  # s (wall); lockstep: an agent this long without answering a phase is hung (under
+#   Zenoh's 10 s lease, so a hung agent is found silent before its token lapses and reads as lost)
 SPAWN_TIMEOUT_S = 30.0  # s (wall) for new agents to come alive (many start at once on 2 cores)
 RSU_START_TIMEOUT_S = 30.0  # s (wall)
 REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
@@ -616,7 +618,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._pub_senses.put(w, SenseBatch(step=k, sim_time=t, worker=w, senses=by_worker[w]))
 
     def _await(self, what: str, pred, world, driven: list[str], k: int) -> None:
-        done = self.inbox.wait(pred, PHASE_TIMEOUT_S)
+        done = self.inbox.wait(pred, LOCKSTEP_SILENT_S)
         with self.inbox.cv:  # an agent whose token vanished mid-phase: its vehicle goes back to SUMO
             lost = sorted(set(self.inbox.lost) & self.driven)
         for vid in lost:
@@ -709,7 +711,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 if commanded:
                     vid = commanded[0]
                     pid = self.spawner.kill(vid, sig)
-                    self.kills.append({"vid": vid, "t": t, "pid": pid, "signal": sig.name, "wall": time.time()})
+                    self.kills.append({"vid": vid, "t": round(t, 6), "pid": pid, "signal": sig.name, "wall": time.time()})
         if 0 <= o["kill_rsu_at"] <= t and self._rsu_killed_at is None and self.rsu is not None:
             self.rsu.kill()
             self.rsu.wait()

@@ -261,6 +261,21 @@ def test_realtime_hung_agent_is_declared_dead_and_its_vehicle_goes_back_to_sumo(
     assert s["safety"]["collisions"] == 0 and s["run"]["partial"] is False
 
 
+def test_lockstep_hung_agent_is_declared_dead_before_its_lease_ends(tmp_path):
+    """SIGSTOP of an agent (lockstep): the step waits LOCKSTEP_SILENT_S for it, under Zenoh's 10 s lease,
+    so it is found silent and killed (agents_timeout), not counted lost when its token lapses (which
+    it was with a 10 s wait); SUMO drives its vehicle from that step on."""
+    s = run(tmp_path, 25.0, "freeze_agent_at=10")
+    r = s["robustness"]
+    (freeze,) = r["kills"]
+    assert freeze["signal"] == "SIGSTOP" and freeze["t"] == round(freeze["t"], 1)
+    assert (r["agents_timeout"], r["agents_lost"]) == (1, 0)
+    traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
+    victim = traj[(traj["vid"] == freeze["vid"]) & (traj["t"] > freeze["t"] + 0.15)]
+    assert len(victim) and (victim["mode"] == "sumo").all(), victim["mode"].value_counts().to_dict()
+    assert s["safety"]["collisions"] == 0 and s["run"]["partial"] is False
+
+
 @pytest.mark.slow
 def test_lockstep_is_deterministic_across_runs(tmp_path):
     a = tmp_path / "a"
