@@ -10,6 +10,7 @@ no re-solve). Last printed line: one JSON object (also written to results/).
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import pathlib
@@ -148,6 +149,7 @@ def rh_step_ms() -> tuple[float, float]:
 
 
 def main() -> int:
+    argparse.ArgumentParser(description=__doc__.split("\n")[0], epilog="No options: it runs every size.").parse_args()
     cfg = SearchConfig()
     out = []
     for M, N in SIZES:

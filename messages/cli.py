@@ -22,6 +22,9 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} -h)\n")
 
 
+SESSION_FLAGS = {"connect": "--connect", "listen": "--listen", "zenoh_config": "--zenoh-config"}
+
+
 def standalone(name: str, register: Callable[[argparse._SubParsersAction], None], argv: list[str] | None) -> int:
     parser = OneLineParser(prog="ecoramp")
     register(parser.add_subparsers(dest="command"))
@@ -29,6 +32,9 @@ def standalone(name: str, register: Callable[[argparse._SubParsersAction], None]
     try:
         return int(args.func(args) or 0)
     except UserError as exc:
+        head, dot, rest = exc.field.partition(".")
+        if head in SESSION_FLAGS:  # the session set-up's own names, as the flags the user typed
+            exc = UserError(SESSION_FLAGS[head] + dot + rest, exc.expected, exc.got)
         print(f"ecoramp {name}: error: {exc}", file=sys.stderr)
         return 2
 

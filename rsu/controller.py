@@ -291,7 +291,7 @@ class ControlConfig:
         kw: dict[str, object] = {}
         for key, val in d.items():
             if key not in known:
-                raise ParameterError(str(key), "one of " + ", ".join(sorted(known)), "unknown key")
+                raise ParameterError(str(key), "one of " + ", ".join(sorted(known)), key)
             if key in _SECTIONS:
                 kw[key] = _section(key, _SECTIONS[key], val)
             else:
@@ -309,7 +309,7 @@ def _section(name: str, typ: type, val: object) -> object:
     kw = {}
     for key, v in val.items():
         if key not in known:
-            raise ParameterError(f"{name}.{key}", "one of " + ", ".join(sorted(known)), "unknown key")
+            raise ParameterError(f"{name}.{key}", "one of " + ", ".join(sorted(known)), key)
         kw[key] = _coerce(f"{name}.{key}", known[key].default, v)
     obj = typ(**kw)
     if hasattr(obj, "validate"):

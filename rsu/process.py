@@ -545,8 +545,7 @@ def _number(v) -> bool:
 
 
 def check_conf(conf: dict) -> None:
-    """The RSU's configuration: known keys of the right types (UserError names the key). The
-    impairment table is checked where it is built (ImpairmentSpec)."""
+    """The RSU's configuration: known keys of the right types (UserError names the key)."""
     for key in conf:
         if key not in CONF_KEYS:
             raise UserError(f"--config {key}", f"one of {', '.join(CONF_KEYS)}", key)
@@ -566,6 +565,10 @@ def check_conf(conf: dict) -> None:
         ControlConfig.from_dict(conf.get("control") or {})
     except UserError as exc:
         raise UserError(f"--config control.{exc.field}", exc.expected, exc.got) from None
+    try:
+        ImpairmentSpec.from_dict(conf.get("impairment"))
+    except UserError as exc:
+        raise UserError(f"--config {exc.field}", exc.expected, exc.got) from None
     demand = conf.get("demand") or []
     if not isinstance(demand, list):
         raise UserError("--config demand", "a list of phases {t0, t1, q_main_per_lane, q_suggested}", demand)
@@ -609,7 +612,7 @@ def _load_conf(args: argparse.Namespace) -> dict:
     if conf.get("clock") == "realtime":
         conf.setdefault("epoch", time.time())
     check_conf(conf)
-    keys.check_id(conf["site"], "site")
+    keys.check_id(conf["site"], "--site")
     return conf
 
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import signal
 import sys
 
 from messages.cli import OneLineParser
@@ -66,9 +68,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """The console script. `agent` and `rsu` are Zenoh processes: they end without the interpreter's
+    """The console script. Output into a closed pipe ends it quietly (exit 141, as SIGPIPE would).
+    `agent` and `rsu` are Zenoh processes: they end without the interpreter's
     teardown, as `python -m vehicle_agent.process` / `rsu.process` do (messages.cli.exit_process)."""
-    code = main()
+    try:
+        try:
+            code = main()
+        finally:
+            sys.stdout.flush()  # here, where a closed pipe is caught (not in the interpreter's teardown)
+    except BrokenPipeError:  # stdout's reader left (`ecoramp view --print-only RUN | head`): not an error of ours
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the final flush would raise again)
+        code = 128 + signal.SIGPIPE
     if sys.argv[1:2] in (["agent"], ["rsu"]):
         from messages.cli import exit_process
 

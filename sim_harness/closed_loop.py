@@ -396,6 +396,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         zcfg = o["zenoh_config"] or None
         self.router = Router(listen=[o["router_listen"]] if o["router_listen"] else None, config_file=zcfg).open()
         self.endpoint = self.router.endpoint
+        if sys.stderr.isatty():  # for `ecoramp bus tap` and other hosts' agents while the run is live
+            print(f"ecoramp: site router {self.endpoint} (site {self.site})", file=sys.stderr)
         # the harness's own traffic goes on the router's session: no loopback hop to its own router
         # (measured: each lockstep hop to or from the harness ~0.3 ms shorter in pooled placement)
         self.session = self.router.session

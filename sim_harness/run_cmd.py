@@ -59,12 +59,29 @@ def options_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return parse_opts(args.opt)
 
 
+def _options_epilog() -> str:
+    """Every strategy's --opt keys, from its OPTIONS table."""
+    from .strategies import load_strategy  # noqa: PLC0415
+
+    lines = ["strategy options (--opt KEY=VALUE):"]
+    for name in STRATEGIES:
+        table = getattr(load_strategy(name), "OPTIONS", {}) or {}
+        lines.append(f"  {name}:" + ("" if table else " none"))
+        for key, (_kind, default, text) in table.items():
+            lines.append(f"    {key} (default {default!r}): {text}")
+    return "\n".join(lines)
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "run",
         help="run one scenario with one strategy in SUMO and score it",
         description="Run a Table I scenario in SUMO with one strategy; writes config.toml, summary.json, "
-        "vehicles.csv, trajectories.parquet, timeseries.csv and tripinfo.xml into the run directory.",
+        "vehicles.csv, trajectories.parquet, timeseries.csv, tripinfo.xml, SUMO's logs and inputs, and the "
+        "Rerun recording.rrd into the run directory (optimal_control adds rsu.rrd, decisions.jsonl, "
+        "rsu_stats.json, agent_stats.jsonl and the processes' logs).",
+        epilog=_options_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--scenario", required=True, metavar="NAME|PATH", help=f"{' | '.join(BUILTIN)} | PATH.toml")
     p.add_argument("--strategy", required=True, metavar="NAME", help=" | ".join(STRATEGIES))

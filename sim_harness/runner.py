@@ -34,7 +34,7 @@ from .metrics import M_PER_MILE, TIMESERIES_COLUMNS, VEHICLE_COLUMNS, Metrics
 from .scenario import Scenario
 from .strategies import RunContext, load_strategy, resolve_options
 from .sumo import STEP_RULE, step_ok, sumo_version
-from .world import ROUTES_FILE, SUMO_ERROR_LOG_FILE, SUMO_LOG_FILE, TRAJECTORY_FILE, TRIPINFO_FILE, World
+from .world import ROUTES_FILE, SUMO_ERROR_LOG_FILE, SUMO_LOG_FILE, TRAJECTORY_FILE, TRIPINFO_FILE, World, preflight
 
 OUTPUT_FILES = (
     "config.toml", "summary.json", "vehicles.csv", "timeseries.csv", TRAJECTORY_FILE, TRIPINFO_FILE,
@@ -185,6 +185,11 @@ class _Terminate(Exception):
     pass
 
 
+def _describe(exc: BaseException) -> str:
+    """An error for summary.json: its type and its message (`RunFailure: pool worker w0 exited ...`)."""
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
+
 def run_scenario(
     scenario: Scenario,
     strategy: str,
@@ -217,6 +222,7 @@ def run_scenario(
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
     writable_dir(out_dir)  # before anything of a previous run is removed
+    preflight(scenario, sumo_extra)
     try:
         for name in OUTPUT_FILES:
             (out_dir / name).unlink(missing_ok=True)
@@ -345,9 +351,9 @@ def run_scenario(
                 error = error or exc
                 summary["run"]["recording_error"] = str(exc)
         if error is not None:
-            summary["run"]["error"] = repr(error)
+            summary["run"]["error"] = _describe(error)
         if world_error is not None and world_error is not error:  # (trajectories.parquet may be incomplete)
-            summary["run"]["world_close_error"] = repr(world_error)
+            summary["run"]["world_close_error"] = _describe(world_error)
         (out_dir / "summary.json").write_text(json.dumps(_clean_json(summary), indent=2, default=_json_default) + "\n")
         _write_csv(out_dir / "vehicles.csv", metrics.vehicle_rows(), VEHICLE_COLUMNS)
         _write_csv(out_dir / "timeseries.csv", metrics.timeseries_rows(), TIMESERIES_COLUMNS)

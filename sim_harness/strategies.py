@@ -88,6 +88,7 @@ class Strategy:
 
 
 _TOML_KINDS = {bool: "a boolean (true or false, unquoted)", int: "an integer", float: "a number", str: "a string"}
+_CLI_KINDS = {bool: "a boolean (true/false, yes/no, on/off, 1/0)", int: "an integer", float: "a finite number", str: "a string"}
 
 
 def convert_option(key: str, kind: type, raw: Any, typed: bool = False) -> Any:
@@ -118,7 +119,7 @@ def convert_option(key: str, kind: type, raw: Any, typed: bool = False) -> Any:
             pass
     if kind is float and isinstance(raw, int) and not isinstance(raw, bool):
         return float(raw)
-    raise UserError(f"--opt {key}", f"a {kind.__name__}", raw)
+    raise UserError(f"--opt {key}", _CLI_KINDS.get(kind, f"a {kind.__name__}"), raw)
 
 
 def resolve_options(cls: type, name: str, raw: dict[str, Any]) -> dict[str, Any]:

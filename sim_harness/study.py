@@ -262,6 +262,7 @@ def parse_study(text: str, path: Path) -> Study:
     """Parse and validate a study file's text (errors name the field: `sweep.loss_rate`)."""
     from .scenario import load_scenario  # noqa: PLC0415
     from .strategies import STRATEGIES, load_strategy  # noqa: PLC0415
+    from .world import preflight  # noqa: PLC0415
 
     try:
         data = tomllib.loads(text)
@@ -312,6 +313,7 @@ def parse_study(text: str, path: Path) -> Study:
             raise UserError("study.duration_s", "a duration (the scenarios' own lengths differ)", None)
         if any(x.name == sc.name for x in scenarios):
             raise UserError(fld, "scenarios with distinct names", sc.name)
+        preflight(sc)  # what only SUMO judges, before any run starts
         scenarios.append(sc)
     if duration is None:
         duration = scenarios[0].total_s

@@ -10,22 +10,25 @@ acceleration over the step is the exact zero-order-hold integration of eq. (1).
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import os
+import subprocess
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from messages.errors import RunFailure
+from messages.errors import RunFailure, UserError
 
-from .demand import ORIGIN_NAMES, ORIGIN_RAMP, Demand, generate_demand, write_routes
+from .demand import ORIGIN_NAMES, ORIGIN_RAMP, Demand, generate_demand, vtype_xml, write_routes
 from .network import E_MAIN_ACC, E_MAIN_DOWN, METER_TLS, Network, build_network
 from .scenario import Scenario
-from .sumo import import_libsumo, traci_constants
+from .sumo import import_libsumo, tool_path, traci_constants
 
 LEADER_LOOKAHEAD_M = 200.0  # m: leaders farther than this are reported as none
 SPEED_MODE_DEFAULT = 31  # SUMO default: all checks on
@@ -43,6 +46,59 @@ SUMO_LOG_FILE = "sumo.log"
 SUMO_ERROR_LOG_FILE = "sumo-warnings.log"
 
 _OPEN_WORLD: list[World] = []
+
+# One dead-end edge: enough for SUMO to load a vType and parse options (preflight below).
+_PREFLIGHT_NET = """<net version="1.20">
+    <location netOffset="0.00,0.00" convBoundary="0.00,0.00,100.00,0.00" origBoundary="0.00,0.00,100.00,0.00" projParameter="!"/>
+    <edge id="e" from="a" to="b" priority="-1">
+        <lane id="e_0" index="0" speed="30.00" length="100.00" shape="0.00,-1.60 100.00,-1.60"/>
+    </edge>
+    <junction id="a" type="dead_end" x="0.00" y="0.00" incLanes="" intLanes="" shape="0.00,0.00 0.00,-3.20"/>
+    <junction id="b" type="dead_end" x="100.00" y="0.00" incLanes="e_0" intLanes="" shape="100.00,-3.20 100.00,0.00"/>
+</net>
+"""
+
+
+def preflight(scenario: Scenario, sumo_extra: list[str] | tuple[str, ...] = ()) -> None:
+    """What only SUMO can judge, checked before a run touches its output directory (a start that
+    fails there has already truncated the previous run's files): the scenario's vType (its
+    emission class) and the extra SUMO options, in one `sumo` run on a one-edge network in a
+    scratch directory (~0.3 s, once per process and input). UserError naming the field, with SUMO's
+    own message."""
+    _preflight(vtype_xml(scenario), (*scenario.sumo.extra_args, *sumo_extra), scenario.source)
+
+
+@functools.lru_cache(maxsize=64)
+def _preflight(vtype: str, extra: tuple[str, ...], source: str) -> None:
+    with tempfile.TemporaryDirectory(prefix="ecoramp-preflight-") as tmp:
+        d = Path(tmp)
+        (d / "net.xml").write_text(_PREFLIGHT_NET)
+        (d / "vtype.rou.xml").write_text("<routes>\n" + vtype + "</routes>\n")
+        cmd = [str(tool_path("sumo")), "-n", "net.xml", "-r", "vtype.rou.xml", "--no-step-log", "true"]
+        why = _sumo_error([*cmd, *extra], d)
+        if why is None:
+            return
+        if not extra or _sumo_error(cmd, d) is not None:  # (the vType alone fails too)
+            field = "vehicle.emission_class" if "emission" in why.lower() else "vehicle"
+            raise UserError(f"{source}: {field}", "values SUMO accepts", f"SUMO: {why}")
+        raise UserError(f"{source}: sumo.extra_args", "options SUMO accepts", f"{list(extra)}: SUMO: {why}")
+
+
+def _nonempty(path: Path) -> bool:
+    try:
+        return path.stat().st_size > 0
+    except OSError:
+        return False
+
+
+def _sumo_error(cmd: list[str], cwd: Path) -> str | None:
+    """SUMO's error lines of a run of `cmd` (one line), or None if it ran."""
+    res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=60)
+    if res.returncode == 0:
+        return None
+    lines = [ln.strip() for ln in (res.stderr + res.stdout).splitlines()]
+    errs = [ln.removeprefix("Error: ") for ln in lines if ln and not ln.startswith(("Quitting", "Warning"))]
+    return " ".join(errs) or f"exit code {res.returncode}"
 
 
 @dataclass(frozen=True)
@@ -302,7 +358,8 @@ class World:
             self._ls.start(args)
         except self._ls.TraCIException as exc:  # e.g. sumo.extra_args or an emission class it does not know
             self._restore_stderr()
-            raise RunFailure(f"SUMO refused to start: {exc} (see {self.out_dir / SUMO_LOG_FILE})") from None
+            logs = [p for p in (self.out_dir / SUMO_LOG_FILE, self.out_dir / SUMO_ERROR_LOG_FILE) if _nonempty(p)]
+            raise RunFailure(f"SUMO refused to start: {exc}" + (f" (see {logs[0]})" if logs else "")) from None
         except Exception:
             self._restore_stderr()
             raise

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -152,16 +153,30 @@ def test_an_interrupt_a_callback_swallowed_still_stops_the_run(tmp_path, monkeyp
     assert s["run"]["partial"] is True and s["run"]["steps"] <= 7
 
 
-def test_a_scenario_sumo_refuses_is_one_line(tmp_path, capsys):
-    # an emission class SUMO does not know, and an option it cannot parse: SUMO's own words, no traceback
+def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path, capsys):
+    """An emission class SUMO does not know, and an option it cannot parse: one line naming the field
+    with SUMO's own words, exit 2, and the previous run in --out untouched (SUMO's start in the run
+    directory had truncated its tripinfo.xml and the other outputs were removed before it)."""
     base = (Path(__file__).resolve().parent.parent / "sim_harness" / "scenarios" / "scenario1.toml").read_text()
-    for i, extra in enumerate(['[vehicle]\nemission_class = "Nope/Nope"\n', '[sumo]\nextra_args = ["--bogus-option"]\n']):
+    out = tmp_path / "o"
+    assert main(["run", "--scenario", "scenario1", "--strategy", "no_control", "--duration", "5", "--out", str(out),
+                 "--no-record", "--no-progress"]) == 0
+    before = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert Path("tripinfo.xml") in before and Path("summary.json") in before
+    capsys.readouterr()
+    cases = [('[vehicle]\nemission_class = "Nope/Nope"\n', "vehicle.emission_class", "Nope/Nope"),
+             ('[sumo]\nextra_args = ["--bogus-option"]\n', "sumo.extra_args", "bogus-option"),
+             ('[sumo]\nextra_args = ["--step-length", "abc"]\n', "sumo.extra_args", "abc")]
+    for i, (extra, field, needle) in enumerate(cases):
         sc = tmp_path / f"s{i}.toml"
         sc.write_text(base + "\n" + extra)
-        rc = main(["run", "--scenario", str(sc), "--strategy", "no_control", "--duration", "1", "--out",
-                   str(tmp_path / f"o{i}"), "--no-record", "--no-progress"])
+        rc = main(["run", "--scenario", str(sc), "--strategy", "no_control", "--duration", "1", "--out", str(out),
+                   "--no-record", "--no-progress"])
         err = capsys.readouterr().err.strip().splitlines()
-        assert rc == 1 and len(err) == 1 and err[0].startswith("ecoramp: error: SUMO refused to start: "), err
+        assert rc == 2 and len(err) == 1 and err[0].startswith(f"ecoramp: error: {sc}: {field}: expected "), err
+        assert needle in err[0] and "SUMO: " in err[0], err
+        after = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+        assert after == before, field
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -217,3 +232,20 @@ def test_argparse_errors_are_one_line_too(capsys, argv):
         main(argv)
     err = capsys.readouterr().err.strip().splitlines()
     assert ei.value.code == 2 and len(err) == 1 and ": error: " in err[0] and "-h)" in err[0], err
+
+
+@pytest.mark.parametrize("unbuffered", [True, False])
+def test_output_into_a_closed_pipe_is_a_quiet_exit_141(unbuffered):
+    """`ecoramp ... | head` once head has left: no BrokenPipeError traceback, SIGPIPE's exit code."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    if unbuffered:
+        env["PYTHONUNBUFFERED"] = "1"
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        study = Path(__file__).resolve().parent.parent / "studies" / "quick.toml"  # (--dry-run prints its plan)
+        p = subprocess.run([sys.executable, "-m", "sim_harness.cli", "study", str(study), "--dry-run"], stdout=w,
+                           stderr=subprocess.PIPE, text=True, env=env, timeout=60)
+    finally:
+        os.close(w)
+    assert (p.returncode, p.stderr) == (141, "")

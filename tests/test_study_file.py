@@ -245,3 +245,18 @@ def test_a_step_that_does_not_divide_a_second_is_named(tmp_path):
     with pytest.raises(UserError) as ei:
         _study(BASE.replace("[study]", "[study]\nstep_s = 0.07"), tmp_path)
     assert str(ei.value).startswith("study.step_s: expected a step in") and "divide 1 s" in str(ei.value)
+
+
+def test_a_scenario_sumo_refuses_fails_the_study_before_any_run(tmp_path, capsys):
+    """SUMO's own judgement of a scenario (here an emission class it does not know) comes when the
+    study file is read, not as a failure of every run."""
+    base = (Path(__file__).resolve().parent.parent / "sim_harness" / "scenarios" / "scenario1.toml").read_text()
+    sc = tmp_path / "odd.toml"
+    sc.write_text(base + '\n[vehicle]\nemission_class = "HBEFA4/nope"\n')
+    p = tmp_path / "s.toml"
+    p.write_text(BASE.replace('scenario = "scenario1"', 'scenario = "odd.toml"'))
+    out = tmp_path / "o"
+    assert cli.main(["study", str(p), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"ecoramp: error: {sc}: vehicle.emission_class: expected "), err
+    assert not out.exists()

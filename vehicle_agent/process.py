@@ -83,9 +83,9 @@ def _cli(args: argparse.Namespace) -> int:
     if conf["cmd_timeout_s"] is not None:
         check_cmd_validity("--cmd-timeout", conf["cmd_timeout_s"])
     check_seed("--seed", conf["seed"])
-    keys.check_id(conf["site"], "site")
+    keys.check_id(conf["site"], "--site")
     if args.vid:
-        keys.check_id(args.vid, "vid")
+        keys.check_id(args.vid, "--vid")
     return run(conf, vids=[args.vid] if args.vid else [], pool=args.pool, lifeline=args.lifeline)
 
 
