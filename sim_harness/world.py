@@ -59,29 +59,56 @@ _PREFLIGHT_NET = """<net version="1.20">
 """
 
 
+def _sumo_options(scenario: Scenario, seed: int, dt: float, net: Path, routes: Path, dets: Path, out_dir: Path) -> list[str]:
+    """The World's own SUMO options (the scenario's extra_args go after them)."""
+    return [
+        "-n", str(net),
+        "-r", str(routes),
+        "-a", str(dets),
+        "--step-length", f"{dt}",
+        "--step-method.ballistic", "true",
+        "--collision.action", "warn",
+        "--collision.mingap-factor", "0",
+        "--collision.check-junctions", "true",
+        "--time-to-teleport", f"{scenario.sumo.time_to_teleport_s:g}",
+        "--seed", str(seed % 2**31),
+        "--tripinfo-output", str(out_dir / TRIPINFO_FILE),
+        "--tripinfo-output.write-unfinished", "true",
+        "--device.emissions.probability", "1",
+        "--no-step-log", "true",
+        "--log", str(out_dir / SUMO_LOG_FILE),
+    ]
+
+
 def preflight(scenario: Scenario, sumo_extra: list[str] | tuple[str, ...] = ()) -> None:
     """What only SUMO can judge, checked before a run touches its output directory (a start that
     fails there has already truncated the previous run's files): the scenario's vType (its
-    emission class) and the extra SUMO options, in one `sumo` run on a one-edge network in a
-    scratch directory (~0.3 s, once per process and input). UserError naming the field, with SUMO's
-    own message."""
-    _preflight(vtype_xml(scenario), (*scenario.sumo.extra_args, *sumo_extra), scenario.source)
+    emission class), loaded by a `sumo` run on a one-edge network in a scratch directory, and the
+    extra options beside the World's own (parsed only, `--save-configuration`: an unknown option,
+    or one the World sets already; their files and values are the real start's to judge). ~0.2 s,
+    once per process and input. UserError naming the field, with SUMO's own message."""
+    _preflight(scenario, (*scenario.sumo.extra_args, *sumo_extra))
 
 
 @functools.lru_cache(maxsize=64)
-def _preflight(vtype: str, extra: tuple[str, ...], source: str) -> None:
+def _preflight(scenario: Scenario, extra: tuple[str, ...]) -> None:
+    sumo = str(tool_path("sumo"))
     with tempfile.TemporaryDirectory(prefix="ecoramp-preflight-") as tmp:
         d = Path(tmp)
         (d / "net.xml").write_text(_PREFLIGHT_NET)
-        (d / "vtype.rou.xml").write_text("<routes>\n" + vtype + "</routes>\n")
-        cmd = [str(tool_path("sumo")), "-n", "net.xml", "-r", "vtype.rou.xml", "--no-step-log", "true"]
-        why = _sumo_error([*cmd, *extra], d)
-        if why is None:
-            return
-        if not extra or _sumo_error(cmd, d) is not None:  # (the vType alone fails too)
+        (d / "vtype.rou.xml").write_text("<routes>\n" + vtype_xml(scenario) + "</routes>\n")
+        why = _sumo_error([sumo, "-n", "net.xml", "-r", "vtype.rou.xml", "--no-step-log", "true"], d)
+        if why is not None:
             field = "vehicle.emission_class" if "emission" in why.lower() else "vehicle"
-            raise UserError(f"{source}: {field}", "values SUMO accepts", f"SUMO: {why}")
-        raise UserError(f"{source}: sumo.extra_args", "options SUMO accepts", f"{list(extra)}: SUMO: {why}")
+            raise UserError(f"{scenario.source}: {field}", "values SUMO accepts", f"SUMO: {why}")
+        if not extra:
+            return
+        own = _sumo_options(scenario, 0, 0.1, d / "n.xml", d / "r.xml", d / "a.xml", d)
+        # (in the caller's directory, as the run: a relative path in an option stays what it is)
+        why = _sumo_error([sumo, *own, *extra, "--save-configuration", str(d / "extra.sumocfg")], Path.cwd())
+        if why is not None:
+            raise UserError(f"{scenario.source}: sumo.extra_args", "options SUMO knows that the harness does not set",
+                            f"{list(extra)}: SUMO: {why}")
 
 
 def _nonempty(path: Path) -> bool:
@@ -332,26 +359,8 @@ class World:
         self._merging: set[str] = set()  # vehicles in LANE_CHANGE_MODE_MERGE (merge_left)
         self._states: dict[str, VehicleState] | None = None
         self.closed = False
-        args = [
-            "sumo",
-            "-n", str(self.network.net_file),
-            "-r", str(routes),
-            "-a", str(dets),
-            "--step-length", f"{self.dt}",
-            "--step-method.ballistic", "true",
-            "--collision.action", "warn",
-            "--collision.mingap-factor", "0",
-            "--collision.check-junctions", "true",
-            "--time-to-teleport", f"{scenario.sumo.time_to_teleport_s:g}",
-            "--seed", str(self.seed % 2**31),
-            "--tripinfo-output", str(self.out_dir / TRIPINFO_FILE),
-            "--tripinfo-output.write-unfinished", "true",
-            "--device.emissions.probability", "1",
-            "--no-step-log", "true",
-            "--log", str(self.out_dir / SUMO_LOG_FILE),
-            *scenario.sumo.extra_args,
-            *sumo_extra,
-        ]
+        args = ["sumo", *_sumo_options(scenario, self.seed, self.dt, self.network.net_file, routes, dets, self.out_dir),
+                *scenario.sumo.extra_args, *sumo_extra]
         self.sumo_args = args
         self._redirect_stderr()
         try:

@@ -153,7 +153,7 @@ def test_an_interrupt_a_callback_swallowed_still_stops_the_run(tmp_path, monkeyp
     assert s["run"]["partial"] is True and s["run"]["steps"] <= 7
 
 
-def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path, capsys):
+def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path, capsys, monkeypatch):
     """An emission class SUMO does not know, and an option it cannot parse: one line naming the field
     with SUMO's own words, exit 2, and the previous run in --out untouched (SUMO's start in the run
     directory had truncated its tripinfo.xml and the other outputs were removed before it)."""
@@ -166,7 +166,7 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
     capsys.readouterr()
     cases = [('[vehicle]\nemission_class = "Nope/Nope"\n', "vehicle.emission_class", "Nope/Nope"),
              ('[sumo]\nextra_args = ["--bogus-option"]\n', "sumo.extra_args", "bogus-option"),
-             ('[sumo]\nextra_args = ["--step-length", "abc"]\n', "sumo.extra_args", "abc")]
+             ('[sumo]\nextra_args = ["--additional-files", "x.add.xml"]\n', "sumo.extra_args", "already set")]
     for i, (extra, field, needle) in enumerate(cases):
         sc = tmp_path / f"s{i}.toml"
         sc.write_text(base + "\n" + extra)
@@ -177,6 +177,13 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
         assert needle in err[0] and "SUMO: " in err[0], err
         after = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
         assert after == before, field
+    # known options pass, a relative path in them taken from the caller's directory, as by the run
+    sc = tmp_path / "ok.toml"
+    sc.write_text(base + '\n[sumo]\nextra_args = ["--fcd-output", "fcd.xml", "--collision.stoptime", "0"]\n')
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--scenario", str(sc), "--strategy", "no_control", "--duration", "1", "--out",
+                 str(tmp_path / "ok"), "--no-record", "--no-progress", "--quiet"]) == 0, capsys.readouterr().err
+    assert (tmp_path / "fcd.xml").stat().st_size > 0
 
 
 @pytest.mark.parametrize("argv,needle", [
