@@ -8,6 +8,7 @@ import os
 import signal
 import sys
 import threading
+import traceback
 from collections.abc import Callable
 from typing import NoReturn
 
@@ -32,11 +33,29 @@ def standalone(name: str, register: Callable[[argparse._SubParsersAction], None]
     try:
         return int(args.func(args) or 0)
     except UserError as exc:
-        head, dot, rest = exc.field.partition(".")
-        if head in SESSION_FLAGS:  # the session set-up's own names, as the flags the user typed
-            exc = UserError(SESSION_FLAGS[head] + dot + rest, exc.expected, exc.got)
-        print(f"ecoramp {name}: error: {exc}", file=sys.stderr)
+        print(f"ecoramp {name}: error: {as_flags(exc)}", file=sys.stderr)
         return 2
+
+
+def as_flags(exc: UserError) -> UserError:
+    """A session set-up error (messages.session names its inputs) named as the flag the user typed."""
+    head, dot, rest = exc.field.partition(".")
+    if head not in SESSION_FLAGS:
+        return exc
+    return UserError(SESSION_FLAGS[head] + dot + rest, exc.expected, exc.got)
+
+
+def process_main(main: Callable[[], int]) -> NoReturn:
+    """Run a Zenoh process's main and end it with exit_process, a crash included (its traceback,
+    exit 1). argparse's exits (usage, --help) come before any session and end as usual."""
+    try:
+        code = main()
+    except SystemExit:
+        raise
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    exit_process(code)
 
 
 def exit_process(code: int) -> NoReturn:
@@ -45,8 +64,11 @@ def exit_process(code: int) -> NoReturn:
     finalizes; CPython ends such a thread with a forced unwind, which aborts when it crosses Rust
     frames (SIGABRT, "FATAL: exception not rethrown": once in CI, a pool worker that had already
     written its stats). The recording writer ends the same way (sim_harness.run_recording)."""
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (the harness, an ssh channel gone) or a closed file
+            pass
     os._exit(code)
 
 

@@ -49,8 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "examples:\n"
             "  ecoramp bus tap --connect tcp/127.0.0.1:PORT\n"
             "  ecoramp bus tap --connect tcp/127.0.0.1:PORT --site sr91 --key 'ecoramp/sr91/v2x/bsm/*' --count 10\n"
-            "PORT: the site router's port: `ecoramp run` prints it at start on a terminal, --opt\n"
-            "      router_listen=tcp/127.0.0.1:PORT fixes it, summary.json run.router keeps it; or the RSU's --listen\n"
+            "PORT: the site router's port: `ecoramp run --strategy optimal_control` prints it at start on a\n"
+            "      terminal, --opt router_listen=tcp/127.0.0.1:PORT fixes it, summary.json run.router keeps it;\n"
+            "      or the RSU's --listen\n"
             "key scheme: ecoramp/<site>/{v2x/bsm/<vid>, v2x/cmd/<vid>, rsu/group, rsu/plan, sim/sense/<vid>,\n"
             "            sim/action/<vid>, clock/tick/<phase>, clock/ack/<sender>, alive/...}"
         ),

@@ -25,7 +25,7 @@ import threading
 import time
 from pathlib import Path
 
-from messages.cli import exit_process, ignore_terminal_interrupt_if_child, standalone, stop_on_signals
+from messages.cli import ignore_terminal_interrupt_if_child, process_main, standalone, stop_on_signals
 
 ignore_terminal_interrupt_if_child()  # before the slow imports
 
@@ -640,4 +640,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    exit_process(main())
+    process_main(main)

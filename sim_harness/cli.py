@@ -12,7 +12,7 @@ import os
 import signal
 import sys
 
-from messages.cli import OneLineParser
+from messages.cli import OneLineParser, as_flags, process_main
 
 # subcommand -> module that owns it (Fig. 2: wire, ramp level, vehicle level, world)
 SUBCOMMANDS = {
@@ -24,6 +24,9 @@ SUBCOMMANDS = {
     "report": "sim_harness.report",
     "view": "sim_harness.view",
 }
+
+
+ZENOH_COMMANDS = ("agent", "rsu", "bus")  # subcommands that are a Zenoh process and nothing else
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from messages.errors import RunFailure, UserError
 
+    args = None
     try:
         parser = build_parser()  # (imports every subcommand's package: a Ctrl-C may come now too)
         args = parser.parse_args(argv)
@@ -57,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         return int(args.func(args) or 0)
     except UserError as exc:
+        if getattr(args, "command", None) in ZENOH_COMMANDS:
+            exc = as_flags(exc)
         print(f"ecoramp: error: {exc}", file=sys.stderr)
         return 2
     except RunFailure as exc:
@@ -69,21 +75,25 @@ def main(argv: list[str] | None = None) -> int:
 
 def entry() -> None:
     """The console script. Output into a closed pipe ends it quietly (exit 141, as SIGPIPE would).
-    `agent` and `rsu` are Zenoh processes: they end without the interpreter's
-    teardown, as `python -m vehicle_agent.process` / `rsu.process` do (messages.cli.exit_process)."""
-    try:
-        try:
-            code = main()
-        finally:
-            sys.stdout.flush()  # here, where a closed pipe is caught (not in the interpreter's teardown)
-    except BrokenPipeError:  # stdout's reader left (`ecoramp view --print-only RUN | head`): not an error of ours
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the final flush would raise again)
-        code = 128 + signal.SIGPIPE
-    if sys.argv[1:2] in (["agent"], ["rsu"]):
-        from messages.cli import exit_process
+    `agent`, `rsu` and `bus` are Zenoh processes only: they end without the interpreter's teardown,
+    as `python -m vehicle_agent.process` / `rsu.process` do (messages.cli.process_main)."""
+    if sys.argv[1:2] and sys.argv[1] in ZENOH_COMMANDS:
+        process_main(_piped(main))
+    sys.exit(_piped(main)())
 
-        exit_process(code)
-    sys.exit(code)
+
+def _piped(main):
+    """`main` with output into a closed pipe as SIGPIPE's exit code (141), not a BrokenPipeError."""
+    def run() -> int:
+        try:
+            try:
+                return main()
+            finally:
+                sys.stdout.flush()  # here, where a closed pipe is caught (not in the interpreter's teardown)
+        except BrokenPipeError:  # stdout's reader left (`ecoramp bus tap ... | head`): not an error of ours
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the final flush would raise again)
+            return 128 + signal.SIGPIPE
+    return run
 
 
 if __name__ == "__main__":

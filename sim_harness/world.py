@@ -47,6 +47,8 @@ SUMO_ERROR_LOG_FILE = "sumo-warnings.log"
 
 _OPEN_WORLD: list[World] = []
 
+PREFLIGHT_TIMEOUT_S = 20.0  # s (wall) for a scratch sumo run
+
 # One dead-end edge: enough for SUMO to load a vType and parse options (preflight below).
 _PREFLIGHT_NET = """<net version="1.20">
     <location netOffset="0.00,0.00" convBoundary="0.00,0.00,100.00,0.00" origBoundary="0.00,0.00,100.00,0.00" projParameter="!"/>
@@ -85,19 +87,29 @@ def preflight(scenario: Scenario, sumo_extra: list[str] | tuple[str, ...] = ()) 
     fails there has already truncated the previous run's files): the scenario's vType (its
     emission class), loaded by a `sumo` run on a one-edge network in a scratch directory, and the
     extra options beside the World's own (parsed only, `--save-configuration`: an unknown option,
-    or one the World sets already; their files and values are the real start's to judge). ~0.2 s,
+    or one the World sets already; their files and values are the real start's to judge). A vType
+    SUMO refuses is tried again with the extra options (a PHEMlight class may need its
+    `--phemlight-path`), and refused only if SUMO then still names its emission class. ~0.2 s,
     once per process and input. UserError naming the field, with SUMO's own message."""
     _preflight(scenario, (*scenario.sumo.extra_args, *sumo_extra))
 
 
 @functools.lru_cache(maxsize=64)
 def _preflight(scenario: Scenario, extra: tuple[str, ...]) -> None:
-    sumo = str(tool_path("sumo"))
+    try:
+        sumo = str(tool_path("sumo"))
+    except RuntimeError as exc:  # (a broken install: the run could not start either)
+        raise RunFailure(str(exc)) from None
     with tempfile.TemporaryDirectory(prefix="ecoramp-preflight-") as tmp:
         d = Path(tmp)
         (d / "net.xml").write_text(_PREFLIGHT_NET)
         (d / "vtype.rou.xml").write_text("<routes>\n" + vtype_xml(scenario) + "</routes>\n")
-        why = _sumo_error([sumo, "-n", "net.xml", "-r", "vtype.rou.xml", "--no-step-log", "true"], d)
+        vtype = [sumo, "-n", str(d / "net.xml"), "-r", str(d / "vtype.rou.xml"), "--no-step-log", "true"]
+        why = _sumo_error(vtype, d)
+        if why is not None and extra:  # an option may be what the vType needs (--phemlight-path ...)
+            with_extra = _sumo_error([*vtype, *extra, "--end", "0"], Path.cwd())
+            if with_extra is None or "emission" not in with_extra.lower():
+                why = None  # passes, or fails for the one-edge network's sake: the real start judges
         if why is not None:
             field = "vehicle.emission_class" if "emission" in why.lower() else "vehicle"
             raise UserError(f"{scenario.source}: {field}", "values SUMO accepts", f"SUMO: {why}")
@@ -119,8 +131,12 @@ def _nonempty(path: Path) -> bool:
 
 
 def _sumo_error(cmd: list[str], cwd: Path) -> str | None:
-    """SUMO's error lines of a run of `cmd` (one line), or None if it ran."""
-    res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=60)
+    """SUMO's error lines of a run of `cmd` (one line), or None if it ran (or was still running after
+    PREFLIGHT_TIMEOUT_S: e.g. waiting on a --remote-port; not a refusal)."""
+    try:
+        res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=PREFLIGHT_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        return None
     if res.returncode == 0:
         return None
     lines = [ln.strip() for ln in (res.stderr + res.stdout).splitlines()]

@@ -165,6 +165,9 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
     assert Path("tripinfo.xml") in before and Path("summary.json") in before
     capsys.readouterr()
     cases = [('[vehicle]\nemission_class = "Nope/Nope"\n', "vehicle.emission_class", "Nope/Nope"),
+             # (tried again with the extra options, which do not help it)
+             ('[vehicle]\nemission_class = "Nope/Nope"\n[sumo]\nextra_args = ["--collision.stoptime", "0"]\n',
+              "vehicle.emission_class", "Nope/Nope"),
              ('[sumo]\nextra_args = ["--bogus-option"]\n', "sumo.extra_args", "bogus-option"),
              ('[sumo]\nextra_args = ["--additional-files", "x.add.xml"]\n', "sumo.extra_args", "already set")]
     for i, (extra, field, needle) in enumerate(cases):
@@ -199,6 +202,13 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
     (["rsu", "--config", 'CONF:{"control": {"zones": {"trigger_s": "a"}}}'], "--config control.zones.trigger_s"),
     (["rsu", "--out", "/proc/x"], "--out"),
     (["report", "RUN", "--out", "/proc/x.md"], "--out"),
+    # the session set-up's errors named as the flags typed (they said connect: / zenoh_config:)
+    (["agent", "--connect", "garbage", "--vid", "m9"], "error: --connect: expected Zenoh endpoints"),
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--zenoh-config", "/nope.json5"], "error: --zenoh-config: "),
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "a b"], "error: --vid: "),
+    (["rsu", "--listen", "garbage"], "error: --listen: expected Zenoh endpoints"),
+    (["rsu", "--config", 'CONF:{"impairment": {"uplink": {"loss": "x"}}}'], "error: --config impairment.uplink.loss: "),
+    (["rsu", "--config", 'CONF:{"control": {"dtt": 0.1}}'], "got 'dtt'"),
 ])
 def test_process_commands_reject_bad_input_in_one_line(tmp_path, capsys, argv, needle):
     """Checked before any session opens (the endpoints given are never dialled)."""

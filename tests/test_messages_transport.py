@@ -481,3 +481,13 @@ def test_exit_process_keeps_the_exit_code_and_the_buffered_output():
     env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout to a pipe: block-buffered
     proc = subprocess.run([sys.executable, "-c", EXIT_CHILD], capture_output=True, text=True, timeout=60, env=env)
     assert (proc.returncode, proc.stdout, proc.stderr) == (3, "buffered, not flushed\n", "err too")
+    # stdout's reader gone (the harness, an ssh channel): still the process's own code, no teardown
+    # (sys.exit would give 120 and "Exception ignored ... BrokenPipeError")
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        proc = subprocess.run([sys.executable, "-c", EXIT_CHILD], stdout=w, stderr=subprocess.PIPE, text=True,
+                              timeout=60, env=env)
+    finally:
+        os.close(w)
+    assert (proc.returncode, proc.stderr) == (3, "err too")

@@ -1,6 +1,7 @@
 """Study files: one-line errors naming the field, and the plan (dedup, ideal runs, stable keys).
 
-No simulation here: parse_study/plan are pure (they only load the scenario and strategy tables).
+No simulation here: parse_study/plan only load the scenario and strategy tables, and have SUMO judge
+each scenario's vType and options once (sim_harness.world.preflight: a scratch sumo run, no traffic).
 """
 
 from __future__ import annotations

@@ -35,7 +35,8 @@ from messages.schema import Ack, AccelCommand, AckBatch, Action, ActionBatch, Se
 from messages.transport import ImpairedSubscriber, Publisher, Subscriber
 from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_of
 
-LOCKSTEP_WAIT_S = 5.0  # s (wall); an expected command that has not arrived by then is counted missing
+LOCKSTEP_WAIT_S = 2.0  # s (wall); an expected command that has not arrived by then is counted missing (a sent
+#   one arrives in ms; under the harness's LOCKSTEP_SILENT_S, so the agent answers before it is deemed hung)
 TIME_EPS = 1e-9  # s; delivery at sent+delay must not slip a step to float round-off
 IDLE_WAIT_S = 0.2  # s (wall); how often an idle agent looks at `closed`
 STOPPED_KEEP = 4096  # vids a pool driver remembers as stopped

@@ -15,7 +15,7 @@ import sys
 import threading
 from pathlib import Path
 
-from messages.cli import exit_process, ignore_terminal_interrupt_if_child, standalone, stop_on_signals
+from messages.cli import ignore_terminal_interrupt_if_child, process_main, standalone, stop_on_signals
 
 ignore_terminal_interrupt_if_child()  # before the slow imports
 
@@ -101,6 +101,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     stop_on_signals(stop, lifeline)
     nodes: dict[str, AgentNode] = {}
     lock = threading.Lock()
+    finishing = threading.Lock()
     connect = conf["connect"] if isinstance(conf["connect"], list) or conf["connect"] is None else [conf["connect"]]
 
     pooled = pool is not None  # batched plumbing (PoolDriver)
@@ -121,13 +122,14 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
                                        wake=driver.wake if driver is not None and realtime else None)
 
         def finish(vid: str) -> None:
-            with lock:
-                node = nodes.pop(vid, None)
-                if driver is not None:
-                    driver.stopped(vid)
-            if node is not None:
-                node.close()
-                _report(conf.get("stats_file"), node.stats())
+            with finishing:  # (the exit waits for a stop the lifeline thread is carrying out)
+                with lock:
+                    node = nodes.pop(vid, None)
+                    if driver is not None:
+                        driver.stopped(vid)
+                if node is not None:
+                    node.close()
+                    _report(conf.get("stats_file"), node.stats())
 
         for vid in vids:
             start(vid)
@@ -141,6 +143,8 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
             _report(conf.get("stats_file"), driver.stats())
         for vid in list(nodes):
             finish(vid)
+        with finishing:
+            pass
     return 0
 
 
@@ -176,4 +180,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    exit_process(main())
+    process_main(main)
