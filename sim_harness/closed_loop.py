@@ -68,6 +68,7 @@ SPAWN_TIMEOUT_S = 30.0  # s (wall) for new agents to come alive (many start at o
 RSU_START_TIMEOUT_S = 30.0  # s (wall)
 REALTIME_START_SLACK_S = 4.0  # s (wall); start to sim t = 0: the RSU's start with its gain-cache warm-up, spawning
 AGENT_STATS_FILE = "agent_stats.jsonl"
+POOL_WORKERS = 2  # -  pooled worker processes by default (one per core here)
 MAX_POOL_WORKERS = 64  # -  pooled worker processes (several hosts' worth)
 REALTIME_SILENT_S = 1.0  # s (wall); realtime: an agent that has not answered a Sense this old is hung
 SENSE_WALL_KEEP = 10_000  # steps of Sense send times kept (realtime)
@@ -114,6 +115,10 @@ def check_control_options(o: dict) -> None:
         check_cmd_validity("--opt cmd_timeout_s", o["cmd_timeout_s"])
     if "workers" in o and not 1 <= o["workers"] <= MAX_POOL_WORKERS:
         raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
+    if o.get("speed", 1.0) != 1.0 and o.get("clock") != "realtime":  # (it would be taken and do nothing)
+        raise UserError("--opt speed", "clock=realtime as well (a lockstep run goes as fast as it can)", o["speed"])
+    if o.get("workers", POOL_WORKERS) != POOL_WORKERS and o.get("placement") != "pooled":
+        raise UserError("--opt workers", "placement=pooled as well (pool worker processes)", o["workers"])
     if o.get("pool_cmd") and o.get("placement") != "pooled":
         raise UserError("--opt pool_cmd", "placement=pooled (a pool command starts pool workers)", o.get("placement"))
     if o.get("pool_cmd"):  # (a program that is not there would fail only once the run had begun)
@@ -359,7 +364,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     OPTIONS = {
         "clock": (str, "lockstep", "lockstep|realtime"),
         "placement": (str, "process", "process|pooled"),
-        "workers": (int, 2, "pooled worker processes"),
+        "workers": (int, POOL_WORKERS, "pooled worker processes"),
         "speed": (float, 1.0, "realtime speed factor (sim s per wall s)"),
         "policy": (str, "optimal", "merge-order policy: optimal|fcfs"),
         "cmd_timeout_s": (float, 0.3, "s without a fresh command before an agent falls back"),

@@ -160,6 +160,9 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"router_listen": "tcp/192.0.2.1:FREE"}, "--opt router_listen", "can listen on"),
     ("optimal_control", {"router_listen": "tcp/127.0.0.1:0"}, "--opt router_listen", "port 0"),  # binds; nobody can dial it
     ("optimal_control", {"zenoh_config": "LISTEN_FILE"}, "--opt zenoh_config", "can listen on"),
+    # options that would be taken and do nothing
+    ("optimal_control", {"speed": 3.0}, "--opt speed", "clock=realtime"),
+    ("optimal_control", {"workers": 4}, "--opt workers", "placement=pooled"),
     # a pooled agent has no process of its own to kill or freeze
     ("optimal_control", {"placement": "pooled", "kill_agent_at": 20}, "--opt kill_agent_at", "placement=process"),
     ("optimal_control", {"placement": "pooled", "freeze_agent_at": 20}, "--opt freeze_agent_at", "placement=process"),
