@@ -756,7 +756,7 @@ def main(argv: list[str] | None = None) -> dict:
             runs["inproc"] = one_run("inproc", "optimal_control_inproc", {}, a, tmp, a.duration, {})
         for placement in ("pooled", "process"):
             if placement not in a.skip:
-                opts = {"placement": placement, "workers": a.workers}
+                opts = {"placement": placement, **({"workers": a.workers} if placement == "pooled" else {})}
                 runs[placement] = one_run(placement, "optimal_control", opts, a, tmp, a.duration,
                                           {"observer": {"parent": me, "window_start": 1e9}})
         if "realtime" not in a.skip:
