@@ -47,11 +47,13 @@ def as_flags(exc: UserError) -> UserError:
 
 def process_main(main: Callable[[], int]) -> NoReturn:
     """Run a Zenoh process's main and end it with exit_process, a crash included (its traceback,
-    exit 1). argparse's exits (usage, --help) come before any session and end as usual."""
+    exit 1; a Ctrl-C, 130). argparse's exits (usage, --help) come before any session and end as usual."""
     try:
         code = main()
     except SystemExit:
         raise
+    except KeyboardInterrupt:  # (before its signal handlers are in place)
+        code = 130
     except BaseException:
         traceback.print_exc()
         code = 1

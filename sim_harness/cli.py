@@ -90,7 +90,7 @@ def _piped(main):
                 return main()
             finally:
                 sys.stdout.flush()  # here, where a closed pipe is caught (not in the interpreter's teardown)
-        except BrokenPipeError:  # stdout's reader left (`ecoramp bus tap ... | head`): not an error of ours
+        except BrokenPipeError:  # stdout's reader left (`ecoramp study S --dry-run | head`): not an error of ours
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the final flush would raise again)
             return 128 + signal.SIGPIPE
     return run

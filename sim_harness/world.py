@@ -28,7 +28,7 @@ from messages.errors import RunFailure, UserError
 from .demand import ORIGIN_NAMES, ORIGIN_RAMP, Demand, generate_demand, vtype_xml, write_routes
 from .network import E_MAIN_ACC, E_MAIN_DOWN, METER_TLS, Network, build_network
 from .scenario import Scenario
-from .sumo import import_libsumo, tool_path, traci_constants
+from .sumo import import_libsumo, sumo_home, tool_path, traci_constants
 
 LEADER_LOOKAHEAD_M = 200.0  # m: leaders farther than this are reported as none
 SPEED_MODE_DEFAULT = 31  # SUMO default: all checks on
@@ -87,9 +87,9 @@ def preflight(scenario: Scenario, sumo_extra: list[str] | tuple[str, ...] = ()) 
     fails there has already truncated the previous run's files): the scenario's vType (its
     emission class), loaded by a `sumo` run on a one-edge network in a scratch directory, and the
     extra options beside the World's own (parsed only, `--save-configuration`: an unknown option,
-    or one the World sets already; their files and values are the real start's to judge). A vType
-    SUMO refuses is tried again with the extra options (a PHEMlight class may need its
-    `--phemlight-path`), and refused only if SUMO then still names its emission class. ~0.2 s,
+    or one the World sets already; their files and values are the real start's to judge). SUMO
+    checks an emission class's name when it reads the vType, whatever its options (a PHEMlight
+    class too, --phemlight-path or not; its data files are the real start's). ~0.2 s,
     once per process and input. UserError naming the field, with SUMO's own message."""
     _preflight(scenario, (*scenario.sumo.extra_args, *sumo_extra))
 
@@ -106,10 +106,6 @@ def _preflight(scenario: Scenario, extra: tuple[str, ...]) -> None:
         (d / "vtype.rou.xml").write_text("<routes>\n" + vtype_xml(scenario) + "</routes>\n")
         vtype = [sumo, "-n", str(d / "net.xml"), "-r", str(d / "vtype.rou.xml"), "--no-step-log", "true"]
         why = _sumo_error(vtype, d)
-        if why is not None and extra:  # an option may be what the vType needs (--phemlight-path ...)
-            with_extra = _sumo_error([*vtype, *extra, "--end", "0"], Path.cwd())
-            if with_extra is None or "emission" not in with_extra.lower():
-                why = None  # passes, or fails for the one-edge network's sake: the real start judges
         if why is not None:
             field = "vehicle.emission_class" if "emission" in why.lower() else "vehicle"
             raise UserError(f"{scenario.source}: {field}", "values SUMO accepts", f"SUMO: {why}")
@@ -134,7 +130,8 @@ def _sumo_error(cmd: list[str], cwd: Path) -> str | None:
     """SUMO's error lines of a run of `cmd` (one line), or None if it ran (or was still running after
     PREFLIGHT_TIMEOUT_S: e.g. waiting on a --remote-port; not a refusal)."""
     try:
-        res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=PREFLIGHT_TIMEOUT_S)
+        res = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=PREFLIGHT_TIMEOUT_S,
+                             env={**os.environ, "SUMO_HOME": str(sumo_home())})
     except subprocess.TimeoutExpired:
         return None
     if res.returncode == 0:

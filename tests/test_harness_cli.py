@@ -165,7 +165,7 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
     assert Path("tripinfo.xml") in before and Path("summary.json") in before
     capsys.readouterr()
     cases = [('[vehicle]\nemission_class = "Nope/Nope"\n', "vehicle.emission_class", "Nope/Nope"),
-             # (tried again with the extra options, which do not help it)
+             # (with extra options too: they are checked apart)
              ('[vehicle]\nemission_class = "Nope/Nope"\n[sumo]\nextra_args = ["--collision.stoptime", "0"]\n',
               "vehicle.emission_class", "Nope/Nope"),
              ('[sumo]\nextra_args = ["--bogus-option"]\n', "sumo.extra_args", "bogus-option"),

@@ -402,11 +402,11 @@ def test_agent_rejects_and_counts_garbage_and_keeps_following_valid_commands(wir
 @pytest.mark.timeout(120)
 def test_agent_answers_a_step_whose_command_never_comes_before_the_harness_gives_up_on_it(wire, tmp_path):
     """Tick(act) names a command that never arrives (an RSU killed between its Tick and its batched
-    commands): the agent counts it missing and answers on its own law after LOCKSTEP_WAIT_S, well
+    commands): the agent counts it missing and answers on its own law after CMD_WAIT_S, well
     inside the harness's LOCKSTEP_SILENT_S (both 5 s once: the healthy agent lost the race and was
     killed as hung)."""
     from sim_harness.closed_loop import LOCKSTEP_SILENT_S
-    from vehicle_agent.node import LOCKSTEP_WAIT_S
+    from vehicle_agent.node import CMD_WAIT_S
 
     vid = "m000042"
     stats_file = tmp_path / "agent_stats.jsonl"
@@ -421,7 +421,7 @@ def test_agent_answers_a_step_whose_command_never_comes_before_the_harness_gives
         act = wire.wait_reply(f"{ROOT}/sim/action/{vid}", lambda m: m.get("step") == 0, timeout=LOCKSTEP_SILENT_S + 5)
         waited = time.monotonic() - t0
         assert act["mode"] != "commanded" and act["cmd_seq"] == -1
-        assert LOCKSTEP_WAIT_S - 0.1 <= waited <= LOCKSTEP_SILENT_S - 2.0, waited
+        assert CMD_WAIT_S - 0.1 <= waited <= LOCKSTEP_SILENT_S - 2.0, waited
         assert _finish(agent) == 0, log.read_text()[-2000:]
     (st,) = [json.loads(x) for x in stats_file.read_text().splitlines()]
     assert st["missing_cmds"] == 1

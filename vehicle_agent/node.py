@@ -35,7 +35,7 @@ from messages.schema import Ack, AccelCommand, AckBatch, Action, ActionBatch, Se
 from messages.transport import ImpairedSubscriber, Publisher, Subscriber
 from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_of
 
-LOCKSTEP_WAIT_S = 2.0  # s (wall); an expected command that has not arrived by then is counted missing (a sent
+CMD_WAIT_S = 2.0  # s (wall); an expected command that has not arrived by then is counted missing (a sent
 #   one arrives in ms; under the harness's LOCKSTEP_SILENT_S, so the agent answers before it is deemed hung)
 TIME_EPS = 1e-9  # s; delivery at sent+delay must not slip a step to float round-off
 IDLE_WAIT_S = 0.2  # s (wall); how often an idle agent looks at `closed`
@@ -165,7 +165,7 @@ class AgentNode:
             sent_bsm = 1
         return Ack(step=sense.step, phase="sense", sender=self.vid, seq=self._bsm_seq, n=sent_bsm)
 
-    def act_step(self, tick: Tick, wait_s: float = LOCKSTEP_WAIT_S) -> Action | None:
+    def act_step(self, tick: Tick, wait_s: float = CMD_WAIT_S) -> Action | None:
         """Phase 3: wait (at most `wait_s`) for the command the RSU says it sent, take what the
         downlink delivers by t_k, decide. None before the first Sense."""
         expected = tick.expect.get(self.vid, -1)
@@ -349,7 +349,7 @@ class PoolDriver:
             return  # no agent of this worker sensed this step, or it acted on the step's first Tick(act)
         self._acted = tick.step
         acts = []
-        deadline = time.monotonic() + LOCKSTEP_WAIT_S  # one wait for the batch, as agents in parallel would
+        deadline = time.monotonic() + CMD_WAIT_S  # one wait for the batch, as agents in parallel would
         for s in batch.senses:
             node = self._nodes.get(s.vid)
             act = None if node is None else self._each(AgentNode.act_step, node, tick, max(0.0, deadline - time.monotonic()))
@@ -363,7 +363,7 @@ class PoolDriver:
 
     def close(self) -> None:
         self._events.put(None)
-        self._thread.join(timeout=LOCKSTEP_WAIT_S + 2.0)
+        self._thread.join(timeout=CMD_WAIT_S + 2.0)
         for sub in self._subs:
             sub.close()
         for pub in (self._pub_ack, self._pub_act):
