@@ -74,6 +74,12 @@ def exit_process(code: int) -> NoReturn:
     os._exit(code)
 
 
+def stdout_to_devnull() -> None:
+    """Once stdout's reader has gone (a closed pipe): later writes, and the final flush, go nowhere
+    instead of raising BrokenPipeError again."""
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
 def ignore_terminal_interrupt_if_child() -> None:
     """A child of the harness (`--lifeline`) leaves a terminal's Ctrl-C to the harness, which stops
     it in order. Called at the top of a process module, before its slow imports."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import queue
 import signal
 import sys
@@ -23,6 +22,7 @@ from typing import Any
 import msgspec
 
 from messages import keys
+from messages.cli import stdout_to_devnull
 from messages.codec import CodecError, RejectCounter, decode
 from messages.errors import UserError
 from messages.schema import tag_of
@@ -126,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         pass  # Ctrl-C is how a tap is stopped; the with-block has closed the session
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, no flush error at exit
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        stdout_to_devnull()
     finally:
         signal.signal(signal.SIGTERM, old_term)
     summary = {"key": key_expr, "messages": counts["messages"], "rejected": rejects.as_dict()}

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import signal
 import sys
 
-from messages.cli import OneLineParser, as_flags, process_main
+from messages.cli import OneLineParser, as_flags, process_main, stdout_to_devnull
 
 # subcommand -> module that owns it (Fig. 2: wire, ramp level, vehicle level, world)
 SUBCOMMANDS = {
@@ -78,22 +77,20 @@ def entry() -> None:
     `agent`, `rsu` and `bus` are Zenoh processes only: they end without the interpreter's teardown,
     as `python -m vehicle_agent.process` / `rsu.process` do (messages.cli.process_main)."""
     if sys.argv[1:2] and sys.argv[1] in ZENOH_COMMANDS:
-        process_main(_piped(main))
-    sys.exit(_piped(main)())
+        process_main(_main_piped)
+    sys.exit(_main_piped())
 
 
-def _piped(main):
-    """`main` with output into a closed pipe as SIGPIPE's exit code (141), not a BrokenPipeError."""
-    def run() -> int:
+def _main_piped() -> int:
+    """`main()`, with output into a closed pipe as SIGPIPE's exit code (141), not a BrokenPipeError."""
+    try:
         try:
-            try:
-                return main()
-            finally:
-                sys.stdout.flush()  # here, where a closed pipe is caught (not in the interpreter's teardown)
-        except BrokenPipeError:  # stdout's reader left (`ecoramp study S --dry-run | head`): not an error of ours
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # (the final flush would raise again)
-            return 128 + signal.SIGPIPE
-    return run
+            return main()
+        finally:
+            sys.stdout.flush()  # here, where a closed pipe is caught (not in the interpreter's teardown)
+    except BrokenPipeError:  # stdout's reader left (`ecoramp study S --dry-run | head`): not an error of ours
+        stdout_to_devnull()
+        return 128 + signal.SIGPIPE
 
 
 if __name__ == "__main__":

@@ -88,7 +88,9 @@ class Strategy:
 
 
 _TOML_KINDS = {bool: "a boolean (true or false, unquoted)", int: "an integer", float: "a number", str: "a string"}
-_CLI_KINDS = {bool: "a boolean (true/false, yes/no, on/off, 1/0)", int: "an integer", float: "a finite number", str: "a string"}
+_BOOL_WORDS = (("true", "false"), ("yes", "no"), ("on", "off"), ("1", "0"))  # --opt KEY=WORD, either case
+_CLI_KINDS = {bool: f"a boolean ({', '.join('/'.join(w) for w in _BOOL_WORDS)})", int: "an integer",
+              float: "a finite number", str: "a string"}
 
 
 def convert_option(key: str, kind: type, raw: Any, typed: bool = False) -> Any:
@@ -106,10 +108,9 @@ def convert_option(key: str, kind: type, raw: Any, typed: bool = False) -> Any:
     if isinstance(raw, str):
         try:
             if kind is bool:
-                if raw.lower() in ("1", "true", "yes", "on"):
-                    return True
-                if raw.lower() in ("0", "false", "no", "off"):
-                    return False
+                for yes, no in _BOOL_WORDS:
+                    if raw.lower() in (yes, no):
+                        return raw.lower() == yes
                 raise ValueError(raw)
             val = kind(raw)
             if kind is float and not math.isfinite(val):

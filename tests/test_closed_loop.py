@@ -162,6 +162,7 @@ def test_ctrl_c_while_the_pool_workers_start_is_a_clean_stop(tmp_path):
     run = json.loads((tmp_path / "summary.json").read_text())["run"]
     assert run["partial"] is True and run["startup_incomplete"] is True and "error" not in run, run
 
+
 def test_ctrl_c_stops_every_process_and_frees_the_port(tmp_path):
     cmd = [*ECORAMP, "run", "--scenario", "scenario1", "--strategy", "optimal_control", "--duration", "600",
            "--out", str(tmp_path)]

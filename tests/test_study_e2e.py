@@ -115,7 +115,6 @@ def test_every_output_file(resumed):
     assert "![scenario1__sweep__overview__vs_latency_ms](plots/scenario1__sweep__overview__vs_latency_ms.png)" in report
 
 
-
 def test_report_aggregate_table_has_each_value_under_its_header(resumed):
     """Each cell of report.md's Aggregate table sits under its own header, with the mean that
     aggregate.csv has for that metric (the headers once missed two metrics and shifted the rest)."""
@@ -142,6 +141,7 @@ def test_report_aggregate_table_has_each_value_under_its_header(resumed):
                 continue
             got = float(cell[h].split()[0]) / (100.0 if h in percent else 1.0)
             assert got == pytest.approx(float(want), abs=0.051 if h in percent or "ms" in h else 0.0051), (h, cell[h], want)
+
 
 def test_results_agree_with_each_runs_summary(resumed):
     out = resumed["out"]
