@@ -59,8 +59,8 @@ import numpy as np
 from . import params
 from .errors import ParameterError
 from .inflow import IdmParams, default_q_suggested, hold_accel, idm_accel, idm_eta, t_proper
-from .merge_order import PatternCache, SearchConfig, Veh, Weights, eta_to_merge, gap_reference, predict_order, search
-from .receding import GroupTracker, Member, Pred, TrackerConfig, lead_in_range
+from .merge_order import PatternCache, SearchConfig, SearchResult, Veh, Weights, eta_to_merge, gap_reference, predict_order, rollout_positions, search
+from .receding import GroupTracker, Member, Pred, TrackerConfig, keeps_gap_min, lead_in_range
 from .safety import SAFETY_BRAKE, SAFETY_MARGIN_M, SAFETY_RATE, SAFETY_RECOVERY, accel_bound, accel_bound_relative, barrier_relative, leader_accel_floor
 from .zones import Zones, main_buffer_end, main_buffer_length, mainline_density, ramp_leader
 
@@ -218,6 +218,7 @@ class ControlConfig:
     gap_ref_speed: float = params.GAP_REF_SPEED  # m/s  gap reference uses max(v_i0, this), see params
     progress_weight: float = params.PROGRESS_WEIGHT  # -  order score: fuel + this x cruise fuel of the distance shortfall
     main_tail: bool = True  # merge orders end with a mainline member when non-members follow it
+    order_checks: int = 0  # -  cheapest orders checked for Gap_min before the choice (0: fuel alone, the paper)
     safety_filter: bool = True  # u = min(u_LQ, u_safe) against every same-lane leader (rsu/safety.py)
     safety_margin_m: float = SAFETY_MARGIN_M  # m
     safety_brake: float = SAFETY_BRAKE  # m/s^2
@@ -264,6 +265,8 @@ class ControlConfig:
         for name in ("main_tail", "safety_filter", "safe_admission"):
             if not isinstance(getattr(self, name), bool):
                 raise ParameterError(name, "true or false", getattr(self, name))
+        if isinstance(self.order_checks, bool) or not isinstance(self.order_checks, int) or self.order_checks < 0:
+            raise ParameterError("order_checks", "an integer >= 0", self.order_checks)
         if not (isinstance(self.cache_entries, int) and self.cache_entries >= 1):
             raise ParameterError("cache_entries", "an integer >= 1", self.cache_entries)
 
@@ -380,6 +383,7 @@ class RampController:
             "resolves": 0, "unsatisfiable": 0, "violations_now": 0, "hold_steps": 0, "rejected_obs": 0,
             "search_ms_max": 0.0, "search_ms_sum": 0.0,
             "filter_steps": 0, "filter_episodes": 0, "filter_saturated": 0, "main_tail_rule": 0,
+            "order_gap_skips": 0, "order_gap_none": 0,
         }
 
     # -- inputs ----------------------------------------------------------------------------
@@ -577,7 +581,7 @@ class RampController:
         res = search(vm, vr, vp, self._scfg, self._cache, self.cfg.policy, main_tail=tail)
         if res.allowed is not None and not bool(np.all(res.allowed)):
             self._stats["main_tail_rule"] += 1
-        traj = predict_order(res.pattern, vm, vr, vp, self._scfg, self._cache)
+        res, traj = self._feasible(res, vm, vr, vp)
         order = res.order
         ms = res.elapsed_s * 1e3
         self._stats["decisions"] += 1
@@ -594,6 +598,36 @@ class RampController:
         ))
         by = {o.vid: o for o in main + ramp}
         return [Member(vid, by[vid].origin, by[vid].length, v0[vid]) for vid in order]
+
+    def _feasible(self, res: SearchResult, vm: list[Veh], vr: list[Veh], vp: Veh | None) -> tuple[SearchResult, dict]:
+        """Eq. 3 holds Gap_min as a hard constraint, and fuel alone favours orders that cut gaps:
+        take the cheapest allowed order whose predicted plan keeps Gap_min over the tracker's check
+        horizon (receding.find_violations), trying at most `order_checks` of them in score order;
+        if none does, the cheapest (the tracker re-solves it). Returns the result with that choice
+        and the chosen order's predicted trajectory."""
+        chosen = res.chosen
+        if self.cfg.order_checks > 0 and res.policy == "optimal" and len(res.patterns) > 1:
+            score = res.score_ml if res.allowed is None else np.where(res.allowed, res.score_ml, np.inf)
+            k = self.cfg.order_checks
+            top = np.argsort(score, kind="stable")[: k + 1].tolist()
+            ranked = [chosen] + sorted((i for i in top if i != chosen and np.isfinite(score[i])),
+                                       key=lambda i: (score[i], res.patterns[i]))
+            ranked = ranked[:k]
+            steps = int(round(self._tcfg.check_horizon_s / self._scfg.dt))
+            S = rollout_positions([res.patterns[i] for i in ranked], vm, vr, vp, self._scfg, steps, self._cache)
+            pred = None if vp is None else Pred(vp.vid, vp.origin, vp.s, vp.v, vp.length)
+            pred_s = None if vp is None else vp.s + vp.v * self._scfg.dt * np.arange(S.shape[0])
+            by = {x.vid: x for x in vm + vr}
+            for j, i in enumerate(ranked):
+                members = [Member(v, by[v].origin, by[v].length, by[v].v_gap) for v in res.orders[i]]
+                if keeps_gap_min(S[:, :, j], members, pred, pred_s, self._tcfg):
+                    if i != chosen:
+                        self._stats["order_gap_skips"] += 1
+                        res = replace(res, chosen=i)
+                    break
+            else:
+                self._stats["order_gap_none"] += 1
+        return res, predict_order(res.pattern, vm, vr, vp, self._scfg, self._cache)
 
     def _may_form(self, lead: VehicleObs) -> bool:
         """Safe admission of the ramp leader: wait (it drives on its own) while its barrier to

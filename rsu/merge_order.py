@@ -52,6 +52,7 @@ __all__ = [
     "fcfs_pattern",
     "search",
     "predict_order",
+    "rollout_positions",
     "progress_penalty",
 ]
 
@@ -359,8 +360,11 @@ def _forward_batch(
     r: np.ndarray,
     pred: Veh | None,
     cfg: SearchConfig,
+    record: np.ndarray | None = None,
 ) -> np.ndarray:
     """Clipped closed-loop prediction of every order at once; returns fuel (mL) per order.
+    `record` (K'+1, n, O), K' <= steps, if given, receives the positions of the first K' steps,
+    and the pass stops there (the fuel returned is then that of K' steps).
 
     Same arithmetic as lqt.simulate on the reduced model + fuel.fuel_rate, rearranged for
     speed: the law u = ff - K z is applied in full coordinates, z = T x + d_k (T and d_k from
@@ -401,7 +405,10 @@ def _forward_batch(
     acc = np.zeros((n, O))
     inv_dt = 1.0 / dt
     v_floor = -cfg.acc_min * dt  # above this speed, -v/dt < acc_min: the stop bound is inactive
-    for _ in range(cfg.steps):
+    n_rec = 0 if record is None else record.shape[0]
+    if n_rec:
+        record[0] = p
+    for k in range(n_rec - 1 if n_rec else cfg.steps):
         np.matmul(X3, KxT, out=U3)
         np.subtract(c, U, out=U)
         if v.min() < v_floor:
@@ -433,7 +440,9 @@ def _forward_batch(
         v += t1
         if lead:
             c -= dc
-    fuel = (acc.sum(axis=0) + params.FUEL_B0 * n * cfg.steps) * dt
+        if k + 1 < n_rec:
+            record[k + 1] = p
+    fuel = (acc.sum(axis=0) + params.FUEL_B0 * n * (n_rec - 1 if n_rec else cfg.steps)) * dt
     return fuel, p.sum(axis=0)
 
 
@@ -563,6 +572,34 @@ def _build_one(pattern: str, lead: bool, cfg: SearchConfig) -> _SizeGains:
     Pw = P @ mdl.w_unit
     Fw = -(Kv @ Mt @ (Acl.T @ Pw) + Kv @ Pw)
     return _SizeGains([pattern], pattern_order(pattern)[None, :], K[None], Fr[None], Fw[None])
+
+
+def rollout_positions(
+    patterns: Sequence[str],
+    main: Sequence[Veh],
+    ramp: Sequence[Veh],
+    pred: Veh | None,
+    cfg: SearchConfig,
+    steps: int,
+    cache: PatternCache | None = None,
+) -> np.ndarray:
+    """Positions (steps+1, n, O) in merge order of the given orders' predictions, as `search`
+    scores them (one batched pass; terminal='q': predict_order per order)."""
+    steps = min(steps, cfg.steps)
+    n = len(main) + len(ramp)
+    out = np.empty((steps + 1, n, len(patterns)))
+    if cfg.terminal != "dare":
+        for o, pat in enumerate(patterns):
+            out[:, :, o] = predict_order(pat, main, ramp, pred, cfg)["s"][: steps + 1]
+        return out
+    size = (cache if cache is not None else PatternCache()).get(len(main), len(ramp), pred is not None, cfg)[0]
+    at = {p: i for i, p in enumerate(size.patterns)}
+    sel = [at[p] for p in patterns]
+    gains = _SizeGains(list(patterns), size.order_idx[sel], size.K[sel], size.Fr[sel], size.Fw[sel], size.KxT[sel])
+    arr = _vehicle_arrays(main, ramp)
+    _, r = _initial_and_reference(gains.order_idx, arr, pred, cfg)
+    _forward_batch(gains, gains.order_idx, arr, r, pred, cfg, record=out)
+    return out
 
 
 def predict_order(

@@ -457,6 +457,8 @@ class RsuRecording:
             elif isinstance(ev, LeaderChanged):
                 self.rec.log_leader(k, t, ev.vid)
                 self._leader, self._marked = ev.vid, -1.0
+                if not ev.vid:  # clear the marker: the map keeps an entity's latest value
+                    self.rec.log_leader_mark(k, t, None, None)
             elif isinstance(ev, Decision):
                 g = self._groups.get(ev.group_id)
                 ranked = ranked_orders(ev)

@@ -189,9 +189,32 @@ def find_violations(
 
     A pair violated at k = 0 only has to not get worse (it is reported separately).
     """
+    found = _violation_mask(S, members, pred, pred_s, cfg)
+    if found is None:
+        return []
+    pairs, gap, gmin, bad = found
+    p_bad, k_bad = np.nonzero(bad.T)
+    out = []
+    for p, k in zip(p_bad.tolist(), (k_bad + 1).tolist()):
+        a, b, kind = pairs[p]
+        out.append(Violation(pred.vid if a == -1 else members[a].vid, members[b].vid, kind, k, float(gap[k, p]),
+                             float(gmin[p])))
+    return out
+
+
+def keeps_gap_min(
+    S: np.ndarray, members: list[Member], pred: Pred | None, pred_s: np.ndarray | None, cfg: TrackerConfig
+) -> bool:
+    """No violation in S (find_violations without building them)."""
+    found = _violation_mask(S, members, pred, pred_s, cfg)
+    return found is None or not found[3].any()
+
+
+def _violation_mask(S, members, pred, pred_s, cfg):
+    """(pairs, gap (K+1, P), Gap_min (P,), violated (K, P) at steps 1..K), or None without pairs."""
     pairs = [(a, b, kind) for a, b, kind in _pairs(members, pred) if a != -1 or pred_s is not None]
     if not pairs:
-        return []
+        return None
     n = S.shape[1]
     a_col = np.array([n if a == -1 else a for a, _, _ in pairs])  # column n: the predecessor
     b_col = np.array([b for _, b, _ in pairs])
@@ -206,13 +229,7 @@ def find_violations(
     need = np.tile(gmin, (gap.shape[0], 1))
     now = active[0] & (gap[0] < gmin)
     need[:, now] = np.minimum(gmin, gap[0])[now]
-    p_bad, k_bad = np.nonzero((active[1:] & (gap[1:] < need[1:] - cfg.gap_tol_m)).T)
-    out = []
-    for p, k in zip(p_bad.tolist(), (k_bad + 1).tolist()):
-        a, b, kind = pairs[p]
-        out.append(Violation(pred.vid if a == -1 else members[a].vid, members[b].vid, kind, k, float(gap[k, p]),
-                             float(gmin[p])))
-    return out
+    return pairs, gap, gmin, active[1:] & (gap[1:] < need[1:] - cfg.gap_tol_m)
 
 
 @dataclass

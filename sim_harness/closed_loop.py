@@ -51,6 +51,7 @@ from messages.session import Router, configured_endpoints, unbindable, zenoh_con
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
+from vehicle_agent.node import TIME_EPS as CMD_TIME_EPS
 from rsu.process import recording_file as rsu_recording_file
 from rsu.process import stats_file as rsu_stats_file
 
@@ -113,6 +114,8 @@ def check_control_options(o: dict) -> None:
         raise UserError("--opt speed", "a finite number > 0", o["speed"])
     if "cmd_timeout_s" in o:  # (the RSU's command validity)
         check_cmd_validity("--opt cmd_timeout_s", o["cmd_timeout_s"])
+    if "order_checks" in o and not o["order_checks"] >= 0:
+        raise UserError("--opt order_checks", "an integer >= 0 (0: the order by fuel alone)", o["order_checks"])
     if "workers" in o and not 1 <= o["workers"] <= MAX_POOL_WORKERS:
         raise UserError("--opt workers", f"an integer in [1, {MAX_POOL_WORKERS}]", o["workers"])
     if o.get("speed", 1.0) != 1.0 and o.get("clock") != "realtime":  # (it would be taken and do nothing)
@@ -221,6 +224,7 @@ def rsu_config(run: RunContext) -> dict:
     control = {
         "dt": run.step_s,
         "policy": run.options["policy"],
+        "order_checks": run.options.get("order_checks", OptimalControlStrategy.OPTIONS["order_checks"][1]),
         "zones": {
             "trigger_s": z.ramp_buffer[1],
             "ramp_buffer_len": z.ramp_buffer[1] - z.ramp_buffer[0],
@@ -367,6 +371,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         "workers": (int, POOL_WORKERS, "pooled worker processes"),
         "speed": (float, 1.0, "realtime speed factor (sim s per wall s)"),
         "policy": (str, "optimal", "merge-order policy: optimal|fcfs"),
+        "order_checks": (int, 0, "take the cheapest of this many merge orders whose plan keeps Gap_min (eq. 3); "
+                         "0: the cheapest by fuel alone (the paper)"),
         "cmd_timeout_s": (float, 0.3, "s without a fresh command before an agent falls back"),
         "fallback": (bool, True, "fall back to car-following on stale commands (false: keep the stale one)"),
         "zenoh_config": (str, "", "Zenoh JSON5 config file for the site router"),
@@ -430,6 +436,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         if run.record:  # the RSU writes its part of the recording under the same id
             self.rsu_conf["record"] = {"path": str(self.out / rsu_recording_file(0)), "run_id": run.run_id}
             self._cmd_log: list[AccelCommand] = []
+            self._cmd_due: list[tuple[int, float, AccelCommand]] = []  # (intake step, delivered_t, cmd)
+            self._step_s = run.step_s
             self._cmd_seen: dict[str, int] = {}  # vid -> newest command seq seen on the bus
             self._down_model = None if self.spec.downlink.ideal else link_models(self.spec, run.seed)[1]
             self._subs.append(Subscriber(s, keys.all_cmd(self.site), self._on_cmd_seen, expect=AccelCommand))
@@ -525,9 +533,12 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._cmd_seen[cmd.vid] = max(cmd.seq, self._cmd_seen.get(cmd.vid, -1))
             self.inbox.cv.notify_all()
 
-    def drain_v2x(self) -> list[tuple]:
-        """Commands seen on the bus since the last call, with their downlink fate (recording only):
-        (kind, vid, seq, sent_t, delivered_t or None if lost), from the same seeded link model.
+    def drain_v2x(self, step: int) -> list[tuple]:
+        """The commands whose downlink fate is known by this step (recording only), from the same
+        seeded link model: (kind, vid, seq, sent_t, delivered_t or None if lost). A delivered one is
+        logged at the step its agent takes it in, delivered_t = that step's time in lockstep (as BSMs
+        at the RSU: the latency is the command's age when applied), the drawn arrival in realtime;
+        a lost one at once.
 
         Lockstep: first wait until every command of the last decision (its Tick(act) lists them) is in,
         so each step records the same commands run after run (the batched commands may still be in
@@ -538,9 +549,19 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         with self.inbox.cv:
             log, self._cmd_log = self._cmd_log, []
         out = []
+        dt = self._step_s
         for c in sorted(log, key=lambda c: (c.issued_at, c.vid, c.seq)):
             delay = 0.0 if self._down_model is None else self._down_model.fate(c.vid, c.seq)
-            out.append(("cmd", c.vid, c.seq, c.issued_at, None if delay is None else c.issued_at + delay))
+            if delay is None:
+                out.append(("cmd", c.vid, c.seq, c.issued_at, None))
+                continue
+            due = c.issued_at + delay
+            k = math.ceil((due - CMD_TIME_EPS) / dt)  # the agent's intake: the first step at or after due
+            self._cmd_due.append((k, k * dt if self.lockstep else due, c))
+        now = [e for e in self._cmd_due if e[0] <= step]
+        self._cmd_due = [e for e in self._cmd_due if e[0] > step]
+        for _k, t_in, c in sorted(now, key=lambda e: (e[0], e[2].issued_at, e[2].vid, e[2].seq)):
+            out.append(("cmd", c.vid, c.seq, c.issued_at, t_in))
         return out
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
@@ -777,6 +798,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
                 "decisions": ctrl.get("decisions", 0),
                 "replans": ctrl.get("replans", 0),
                 "unsatisfiable": ctrl.get("unsatisfiable", 0),
+                "order_gap_skips": ctrl.get("order_gap_skips", 0),
+                "order_gap_none": ctrl.get("order_gap_none", 0),
                 "search_ms_mean": ctrl.get("search_ms_mean"),
                 "search_ms_max": ctrl.get("search_ms_max"),
                 "compute_ms": rsu.get("compute_ms"),

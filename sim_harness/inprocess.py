@@ -38,7 +38,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
 
     name = "optimal_control_inproc"
     OPTIONS = {k: v for k, v in OptimalControlStrategy.OPTIONS.items()
-               if k in ("policy", "cmd_timeout_s", "fallback") or k.startswith(("uplink_", "downlink_"))}
+               if k in ("policy", "order_checks", "cmd_timeout_s", "fallback") or k.startswith(("uplink_", "downlink_"))}
 
     @classmethod
     def check_options(cls, o: dict) -> None:
@@ -118,6 +118,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
             "control": {
                 "groups": ctrl.get("groups", 0), "decisions": ctrl.get("decisions", 0),
                 "replans": ctrl.get("replans", 0), "unsatisfiable": ctrl.get("unsatisfiable", 0),
+                "order_gap_skips": ctrl.get("order_gap_skips", 0), "order_gap_none": ctrl.get("order_gap_none", 0),
                 "compute_ms": self.rsu.compute_stats(),
                 **self.driving_counts(),
                 "policy": self.run.options["policy"],

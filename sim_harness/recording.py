@@ -13,7 +13,7 @@ support a `/**` suffix: `/vehicles/speed/**` selects the speed of every vehicle)
                                   (colour + legend via the AnnotationContext on /world),
                                   label = vehicle id
     /world/leader                 every step  Points2D under the current ramp leader (the RSU's file: at
-                                              its latest BSM position)
+                                              its latest BSM position; empty when there is none)
     /timespace/mainline           sampled  Points2D (t, s) of mainline vehicles, colour = speed
     /timespace/ramp               sampled  Points2D (t, s) of the other vehicles
     /timespace/zones              static  Boxes2D [t_first, t_last] x [s0, s1] per zone
@@ -64,6 +64,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 import os
 import sys
 import threading
@@ -708,10 +709,12 @@ class Recorder:
             self._leader = new
             self._leader_known = True
 
-    def log_leader_mark(self, step: int, t: float, x: float, y: float) -> None:
+    def log_leader_mark(self, step: int, t: float, x: float | None, y: float | None) -> None:
         """The ramp leader's position as this process knows it (the RSU: from its latest BSM), for a
-        recording without vehicle frames; one with frames draws `/world/leader` from them."""
-        self._append(step, "leader_marks", (int(step), _ns(t), float(x), float(y)))
+        recording without vehicle frames; one with frames draws `/world/leader` from them.
+        x = y = None: no leader (the marker is cleared)."""
+        xy = (math.nan, math.nan) if x is None or y is None else (float(x), float(y))
+        self._append(step, "leader_marks", (int(step), _ns(t), *xy))
 
     def log_inflow(self, step: int, t: float, q_suggested_veh_h: float, q_achieved_veh_h: float) -> None:
         """Inflow regulation: the RSU's suggested ramp inflow versus the achieved one (veh/h)."""
@@ -1138,8 +1141,10 @@ class Recorder:
             )
         if b.leader_marks:
             ev = sorted(b.leader_marks, key=lambda e: e[0])
+            xy = np.array([e[2:] for e in ev]).reshape(-1, 2)
+            some = ~np.isnan(xy[:, 0])  # (an empty row: no leader)
             rec.send_columns(P_LEADER_MARK, indexes=_time_columns([e[0] for e in ev], [e[1] for e in ev]),
-                             columns=rr.Points2D.columns(positions=np.array([e[2:] for e in ev])).partition([1] * len(ev)))
+                             columns=rr.Points2D.columns(positions=xy[some]).partition(some.astype(int).tolist()))
         if b.inflow:
             ev = sorted(b.inflow, key=lambda e: e[0])
             idx = _time_columns([e[0] for e in ev], [e[1] for e in ev])

@@ -124,13 +124,29 @@ def _policy(run_dir: Path, summary: dict) -> str:
     return _strategy_options(run_dir).get("policy", "optimal")
 
 
+def _demand_of(run_dir: Path) -> str | None:
+    """The run's scenario settings as config.toml resolved them ([scenario] and run.scale_phases),
+    as one comparable string; None when config.toml cannot be read."""
+    try:
+        conf = tomllib.loads((run_dir / "config.toml").read_text())
+        return json.dumps([conf["scenario"], conf["run"].get("scale_phases", False)], sort_keys=True)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def collect(paths: list[str | Path]) -> Collected:
-    """Finished, unimpaired runs under the given paths (one per scenario/strategy/seed/duration)."""
+    """Finished, unimpaired runs under the given paths (one per scenario/strategy/seed/duration).
+
+    Two runs of one scenario name and duration must have the same scenario settings (a changed
+    copy of a scenario file, or scale_phases on in one and off in the other, is another experiment)."""
     found: list[Path] = []
+    unfinished: list[Path] = []
     for p in paths:
         p = Path(p)
         if (p / "summary.json").is_file():
             found.append(p)
+        elif (p / "config.toml").is_file():  # a run stopped before it wrote summary.json
+            unfinished.append(p)
         elif p.is_dir():
             subs = sorted(s.parent for s in p.rglob("summary.json"))
             if not subs:
@@ -140,7 +156,9 @@ def collect(paths: list[str | Path]) -> Collected:
             raise UserError("RUN_DIR", "a run directory with summary.json, or a folder holding run directories", str(p))
     col = Collected()
     seen: dict[tuple, Path] = {}
-    skipped = {"partial": [], "impaired": [], "drill": [], "rsu_down": [], "duplicate": [], "unreadable": []}
+    demand: dict[tuple[str, float], tuple[str | None, Path]] = {}
+    skipped = {"partial": [], "impaired": [], "drill": [], "rsu_down": [], "duplicate": [], "unreadable": [],
+               "unfinished": unfinished}
     for d in dict.fromkeys(found):
         try:
             s = json.loads((d / "summary.json").read_text())
@@ -163,6 +181,12 @@ def collect(paths: list[str | Path]) -> Collected:
         if _rsu_down(s):
             skipped["rsu_down"].append(d)
             continue
+        dem = _demand_of(d)
+        first = demand.setdefault((run.scenario, run.duration_s), (dem, d))
+        if None not in (dem, first[0]) and dem != first[0]:
+            raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "
+                            "scenario settings (config.toml [scenario] and scale_phases; give a changed copy its own name)",
+                            f"{first[1]} and {d}, which differ")
         k = (run.scenario, run.strategy, run.policy, run.seed, run.duration_s)
         if k in seen:
             skipped["duplicate"].append(d)
@@ -172,7 +196,8 @@ def collect(paths: list[str | Path]) -> Collected:
     why = {"partial": "interrupted or failed (run.partial)", "impaired": "impaired communication (see ecoramp study)",
            "drill": "robustness drill (a killed or frozen agent, a killed RSU)",
            "rsu_down": "the RSU was down for part of the run (see summary.json robustness)",
-           "duplicate": "same scenario, strategy, seed and duration as another run", "unreadable": "unreadable summary.json"}
+           "duplicate": "same scenario, strategy, seed and duration as another run", "unreadable": "unreadable summary.json",
+           "unfinished": "no summary.json (stopped while it started)"}
     for k, ds in skipped.items():
         if ds:
             ex = ", ".join(str(x) for x in ds[:3]) + (f", ... ({len(ds)} in all)" if len(ds) > 3 else "")

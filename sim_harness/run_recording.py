@@ -317,7 +317,7 @@ class RunRecorder:
             meter = (state, getattr(getattr(strategy, "meter", None), "rate", None))
             self._meter_state = state
         drain = getattr(strategy, "drain_v2x", None)
-        v2x = drain() if drain is not None else None
+        v2x = drain(int(f.step)) if drain is not None else None
         ann = getattr(world, "frame_annotations", None) or None  # a fresh dict per step: safe to hold
         self._meta.append((int(f.step), float(f.t), len(f.ids), ID_SEP.join(f.ids), ann, meter, v2x or None))
         self._floats += (f.x, f.y, f.s, f.speed, f.accel, f.leader_gap)

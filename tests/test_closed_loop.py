@@ -402,7 +402,13 @@ def test_recording_agrees_with_the_trajectories(ideal):
     xy = traj.set_index(["step", "vid"])[["x", "y"]]
     for r in marks:
         who = [vid for k, vid in changes if k <= r["step"]][-1]
+        if not who:  # no leader: the marker is cleared, at the change
+            assert r["Points2D:positions"] == [] and (r["step"], "") in changes
+            continue
         assert who.startswith("r") and xy.loc[(r["step"], who)].tolist() == pytest.approx(r["Points2D:positions"][0], abs=1e-3)
+    for k, who in changes:  # and every change to no leader has its empty marker
+        if not who:
+            assert any(r["step"] == k and r["Points2D:positions"] == [] for r in marks), k
     # the RSU's decisions on record are the ones the summary counts
     decisions = read_rows(out / "rsu.rrd", "/rsu/decisions")
     assert len(decisions) == s["control"]["decisions"] >= 1
@@ -502,3 +508,24 @@ def test_every_summary_key_is_explained_in_the_readme(ideal):
     keys = {k for sec in s.values() for k in sec}
     keys |= {k for group in s["metrics"].values() for k in group}
     assert set(s) <= named and keys - named == set()
+
+
+def test_recorded_latencies_are_the_ages_at_intake_in_both_directions(tmp_path):
+    """Oracle: the configured links and the step. In lockstep a 150 ms downlink is taken in two steps
+    after issue and a 50 ms uplink one step after sending, so /v2x/stats/{cmd,bsm}_latency_ms are 200 and
+    100 ms (as summary.json's command age and age of information), and a command is on record at the
+    step it was taken in, not before."""
+    from test_recording_common import read_rows
+
+    s = run(tmp_path, 30.0, "placement=pooled", "downlink_latency_ms=150", "uplink_latency_ms=50")
+    assert s["v2x"]["cmd_age_p50_ms"] == pytest.approx(200.0) and s["v2x"]["aoi_p50_ms"] == pytest.approx(100.0)
+    for kind, rrd, ms in (("cmd", "recording.rrd", 200.0), ("bsm", "rsu.rrd", 100.0)):
+        rows = read_rows(tmp_path / rrd, f"/v2x/stats/{kind}_latency_ms")
+        assert len(rows) > 50, kind
+        assert all(r["Scalars:scalars"] == pytest.approx([ms, ms]) for r in rows), kind
+    rows = read_rows(tmp_path / "recording.rrd", "/v2x/cmd/delivered")
+    assert rows
+    for r in rows:
+        t = r["sim_time"] / 1e9
+        assert all(d == pytest.approx(t) for d in r["delivered_t_s"]), r["step"]
+        assert all(x == pytest.approx(200.0) for x in r["latency_ms"]), r["step"]

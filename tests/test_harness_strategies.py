@@ -217,6 +217,12 @@ def test_rsu_config_of_a_partial_option_set_uses_the_default_command_validity(tm
     assert rsu_config(ctx)["cmd_validity_s"] == 0.3
     full = S.resolve_options(S.load_strategy("optimal_control"), "optimal_control", {"cmd_timeout_s": "0.5"})
     assert rsu_config(replace(ctx, options=full))["cmd_validity_s"] == 0.5
+    assert rsu_config(ctx)["control"]["order_checks"] == 0  # the paper's choice unless asked
+    checked = S.resolve_options(S.load_strategy("optimal_control"), "optimal_control", {"order_checks": "8"})
+    conf = rsu_config(replace(ctx, options=checked))
+    from rsu.controller import ControlConfig
+
+    assert ControlConfig.from_dict(conf["control"]).order_checks == 8  # as the RSU process builds it
 
 
 def test_merged_rsu_stats_add_counts_keep_maxima_and_take_the_newest_state():

@@ -193,7 +193,7 @@ def test_same_content_as_the_recorder_fed_in_process(network, tmp_path):
     ctx = RunContext(sc, 1, tmp_path / "proc", "same-content", "ramp_metering", 60.0, 0.1)
     world, _ = fake_world(network)
     queue: list = []
-    strategy = SimpleNamespace(meter=SimpleNamespace(rate=600.0), drain_v2x=lambda: queue.pop() if queue else [])
+    strategy = SimpleNamespace(meter=SimpleNamespace(rate=600.0), drain_v2x=lambda _step: queue.pop() if queue else [])
     rec = RunRecorder(ctx, world)
     for f, ann, meter, v2x in steps:
         world.frame, world.frame_annotations, world.meter_state = f, ann, meter

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from scipy import stats
 
+from messages.errors import UserError
 from sim_harness import cli
 from sim_harness.report import build_report, collect, fuel_per_mile_saving_pct, gain_pct, paper_reference
 
@@ -141,6 +142,28 @@ def test_collect_searches_folders_and_dedups(runs):
                                                               ("optimal_control", 1), ("ramp_metering", 1)]
     assert any("same scenario, strategy, seed and duration" in n for n in col.notes)
     assert "Optimal Control" in build_report(col)
+
+
+@pytest.mark.e2e
+def test_collect_skips_unfinished_runs_and_refuses_mixed_scenario_settings(runs, tmp_path):
+    base, dirs = runs
+    early = tmp_path / "early"  # Ctrl-C while it started: config.toml and SUMO's files, no summary.json
+    early.mkdir()
+    shutil.copy(dirs["nc1"] / "config.toml", early / "config.toml")
+    col = collect([dirs["nc1"], early])
+    assert [r.path for r in col.runs] == [dirs["nc1"]]
+    assert any("no summary.json" in n and str(early) in n for n in col.notes)
+    # a changed copy of the scenario file; the first 30 s of the phases against phases scaled to 30 s
+    for i, edit in enumerate((("main_pcu_h_ln = 1600.0", "main_pcu_h_ln = 400.0"),
+                              ("duration_s = 15.0", "duration_s = 600.0"))):
+        other = tmp_path / f"nc2_{i}"
+        shutil.copytree(dirs["nc2"], other)
+        conf = (other / "config.toml").read_text()
+        assert edit[0] in conf
+        (other / "config.toml").write_text(conf.replace(edit[0], edit[1], 1))
+        with pytest.raises(UserError, match="scenario settings") as exc:
+            collect([dirs["nc1"], other])
+        assert str(dirs["nc1"]) in str(exc.value) and str(other) in str(exc.value)
 
 
 def test_report_errors_are_one_line(tmp_path, capsys):

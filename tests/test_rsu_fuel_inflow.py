@@ -62,6 +62,18 @@ def test_idm_equilibrium_gap_closed_form(v):
     assert sol.y[0, -1] == pytest.approx(s_e, rel=1e-4)
 
 
+@pytest.mark.parametrize("v,gap,dv,want", [
+    # Treiber, Hennecke & Helbing (2000) Table I (T 1.6 s, s0 2 m, a 0.73, b 1.67 m/s^2, delta 4), v0 = 32.99 m/s:
+    # s* = 2 + 20 x 1.6 + 20 x 5 / (2 sqrt(0.73 x 1.67)) = 79.2846 m; a (1 - (20/32.99)^4 - (s*/30)^2)
+    (20.0, 30.0, 5.0, 0.73 * (1 - (20 / 32.99) ** 4 - (79.28458 / 30.0) ** 2)),
+    # leader pulling away: v T + v dv / (2 sqrt(a b)) < 0, so s* = s0 (Treiber's max(0, .))
+    (10.0, 25.0, -15.0, 0.73 * (1 - (10 / 32.99) ** 4 - (2.0 / 25.0) ** 2)),
+    (32.99, None, 0.0, 0.0),
+])
+def test_idm_accel_against_hand_values(v, gap, dv, want):
+    assert idm_accel(v, gap, dv, IdmParams()) == pytest.approx(want, rel=1e-5, abs=1e-12)
+
+
 def test_idm_eta_matches_ode_solution():
     p = IdmParams()
     def rhs(t, y):

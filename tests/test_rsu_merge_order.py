@@ -9,6 +9,7 @@ import pytest
 import scipy.linalg as sla
 
 from rsu import params
+from rsu.controller import ControlConfig, Decision, GroupFormed, RampController, VehicleObs
 from rsu.errors import ParameterError
 from rsu.merge_order import (
     PatternCache,
@@ -18,6 +19,7 @@ from rsu.merge_order import (
     enumerate_patterns,
     fcfs_pattern,
     predict_order,
+    rollout_positions,
     search,
 )
 
@@ -30,8 +32,9 @@ def _fuel(v, a):  # eq. 8 written out again, with the reference constants
     return b0 + b1 * v + b2 * v**2 + b3 * v**3 + max(a, 0.0) * (c0 + c1 * v + c2 * v**2)
 
 
-def _brute_force(main, ramp, pred, cfg: SearchConfig):
-    """Every interleaving by recursion; each simulated on its own with a per-order Riccati loop."""
+def _brute_force(main, ramp, pred, cfg: SearchConfig, with_positions: bool = False):
+    """Every interleaving by recursion; each simulated on its own with a per-order Riccati loop.
+    with_positions: each entry also holds the order (Veh tuple) and its positions (N+1, n)."""
     orders = []
 
     def rec(i, j, acc):
@@ -60,13 +63,13 @@ def _brute_force(main, ramp, pred, cfg: SearchConfig):
             row[0] = -1
             rows.append(row)
             qy.append(w.q_gap_main if order[0].origin == "main" else w.q_gap_ramp)
-            ref.append((1 + cfg.gap_ref_margin) * cfg.gap_headway * order[0].v_gap)
+            ref.append((1 + cfg.gap_ref_margin) * cfg.gap_headway * max(order[0].v_gap, cfg.gap_ref_speed))
         for i in range(1, n):
             row = np.zeros(2 * n)
             row[i - 1], row[i] = 1, -1
             rows.append(row)
             qy.append(w.q_gap_main if order[i].origin == "main" else w.q_gap_ramp)
-            ref.append((1 + cfg.gap_ref_margin) * cfg.gap_headway * order[i].v_gap)
+            ref.append((1 + cfg.gap_ref_margin) * cfg.gap_headway * max(order[i].v_gap, cfg.gap_ref_speed))
         for i in range(n):
             row = np.zeros(2 * n)
             row[n + i] = 1
@@ -116,6 +119,7 @@ def _brute_force(main, ramp, pred, cfg: SearchConfig):
             S = C.T @ Qy @ C + A.T @ S @ Acl
         x = np.array([o.s for o in order] + [o.v for o in order])
         fuel = 0.0
+        positions = [x[:n].copy()]
         for k in range(N):
             u = ffs[k] - Ks[k] @ x
             for i in range(n):
@@ -123,8 +127,13 @@ def _brute_force(main, ramp, pred, cfg: SearchConfig):
                 u[i] = min(max(u[i], lo), cfg.acc_max)
                 fuel += _fuel(x[n + i], u[i]) * DT
             x = A @ x + B @ u
+            positions.append(x[:n].copy())
         dist = float(np.sum(x[:n]) - sum(o.s for o in order))
-        out.append(("".join("m" if o.origin == "main" else "r" for o in order), fuel, dist))
+        if with_positions:
+            out.append(("".join("m" if o.origin == "main" else "r" for o in order), fuel, dist, order,
+                        np.array(positions)))
+        else:
+            out.append(("".join("m" if o.origin == "main" else "r" for o in order), fuel, dist))
     return out
 
 
@@ -155,6 +164,84 @@ def test_search_matches_brute_force(M, N, lead):
     best = min(f for _, f, _ in bf)
     want = min(p for p, f, _ in bf if f <= best * (1 + 1e-9))
     assert res.pattern == want
+
+
+@pytest.mark.parametrize("M,N,lead", [(2, 2, False), (3, 2, True), (1, 3, True)])
+def test_search_matches_brute_force_with_the_deployed_config(M, N, lead):
+    cfg = ControlConfig().search_config()  # gap references floored at v_desired (gap_ref_speed)
+    assert cfg.gap_ref_speed > 0
+    main, ramp, pred = _group(M, N, seed=7 * M + N, lead=lead)
+    res = search(main, ramp, pred, cfg, PatternCache())
+    bf = _brute_force(main, ramp, pred, cfg)
+    got = dict(zip(res.patterns, res.fuel_ml))
+    for pat, fuel, _ in bf:
+        assert got[pat] == pytest.approx(fuel, rel=1e-8)
+    assert res.pattern == min(bf, key=lambda e: (e[1], e[0]))[0]
+
+
+@pytest.mark.parametrize("terminal,M,N", [("dare", 2, 2), ("dare", 3, 1), ("q", 1, 2)])
+def test_rollout_positions_match_brute_force(terminal, M, N):
+    cfg = SearchConfig(terminal=terminal)
+    main, ramp, pred = _group(M, N, seed=4, lead=True)
+    bf = _brute_force(main, ramp, pred, cfg, with_positions=True)
+    S = rollout_positions([e[0] for e in bf][::-1], main, ramp, pred, cfg, 120, PatternCache())
+    assert S.shape == (121, M + N, len(bf))
+    for o, e in enumerate(bf[::-1]):
+        np.testing.assert_allclose(S[:, :, o], e[4][:121], rtol=0, atol=1e-7)
+
+
+def _keeps_gap_min(order, S, k_check, headway=2.0):
+    """Eq. 3 on positions S (K+1, n) of `order` (Veh tuple), steps 1..k_check: same-lane neighbours
+    always, cross-lane neighbours in merge order once the ramp one is at s >= 0 (the merging area);
+    a pair already short at step 0 must only not get shorter."""
+    pairs = []
+    for lane in ("main", "ramp"):
+        idx = [i for i, o in enumerate(order) if o.origin == lane]
+        pairs += [(a, b, True) for a, b in zip(idx, idx[1:])]
+    pairs += [(i - 1, i, False) for i in range(1, len(order)) if order[i - 1].origin != order[i].origin]
+    for a, b, same in pairs:
+        g_min = headway * order[b].v_gap
+        gap = S[: k_check + 1, a] - S[: k_check + 1, b] - order[a].length
+        ramp_s = S[: k_check + 1, a if order[a].origin == "ramp" else b]
+        active = np.ones(k_check + 1, bool) if same else ramp_s >= 0.0
+        need = gap[0] if active[0] and gap[0] < g_min else g_min
+        if np.any(active[1:] & (gap[1:] < need - 1e-6)):
+            return False
+    return True
+
+
+def test_the_decision_takes_the_cheapest_order_whose_plan_keeps_gap_min():
+    # eq. 3 holds Gap_min as a hard constraint: of the cheapest `order_checks` orders (brute force,
+    # its own rollouts), the first whose plan keeps it over the tracker's check horizon; none: the cheapest
+    ccfg = ControlConfig(order_checks=8)
+    scfg = ccfg.search_config()
+    assert scfg.progress_weight == 0.0  # the score is the fuel
+    k_check = round(ccfg.check_horizon_s / DT)
+    rng = np.random.default_rng(7)
+    used = skipped = 0
+    for _ in range(14):
+        M, N = int(rng.integers(1, 4)), int(rng.integers(1, 4))
+        veh = {f"r{j}": ("ramp", -199.0 - 38.0 * j + rng.uniform(-3, 3), 15.0 + rng.uniform(-2, 2)) for j in range(N)}
+        veh |= {f"m{j}": ("main", -345.0 - 70.0 * j + rng.uniform(-25, 15), rng.uniform(28, 33)) for j in range(M)}
+        ctl = RampController(ccfg)
+        ctl.set_demand(1600 / 3600)
+        out = ctl.step(0.0, {vid: VehicleObs(vid, o, x, v, 0.0, 0, 0.0, 5.0) for vid, (o, x, v) in veh.items()})
+        formed = [e for e in out.events if isinstance(e, GroupFormed)]
+        dec = [e for e in out.events if isinstance(e, Decision)]
+        if not dec or len(formed[0].main) != M or not formed[0].main:
+            continue  # every mainline vehicle a member: the tail rule is off, no predecessor
+        assert ctl.stats()["main_tail_rule"] == 0
+        main = [Veh(vid, "main", veh[vid][1], veh[vid][2], 5.0, veh[vid][2]) for vid in formed[0].main]
+        ramp = [Veh(vid, "ramp", veh[vid][1], veh[vid][2], 5.0, veh[vid][2]) for vid in formed[0].ramp]
+        ranked = sorted(_brute_force(main, ramp, None, scfg, with_positions=True), key=lambda e: (e[1], e[0]))
+        ok = [e for e in ranked[: ccfg.order_checks] if _keeps_gap_min(e[3], e[4], k_check)]
+        want = ok[0] if ok else ranked[0]
+        assert dec[0].chosen == tuple(x.vid for x in want[3])
+        used += 1
+        skipped += want is not ranked[0]
+    assert used >= 6 and skipped >= 1, (used, skipped)
+    with pytest.raises(ParameterError, match="order_checks"):
+        ControlConfig(order_checks=-1)
 
 
 @pytest.mark.parametrize("M,N", [(2, 2), (3, 3), (1, 4)])

@@ -281,7 +281,7 @@ def test_main_tail_rule_picks_the_cheapest_order_ending_with_a_mainline_vehicle(
     ends_m = [i for i, p in enumerate(tail.patterns) if p.endswith("m")]
     assert tail.pattern.endswith("m")
     assert tail.chosen == min(ends_m, key=lambda i: (tail.fuel_ml[i], tail.patterns[i]))
-    assert search([], ramp, None, cfg, main_tail=True).pattern == "rr"  # nothing to put last
+    assert search([], ramp, None, cfg, main_tail=True).allowed is None  # no mainline member: the rule is off
 
 
 def test_gap_reference_floor_and_config_validation():
