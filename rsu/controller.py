@@ -581,7 +581,7 @@ class RampController:
         res = search(vm, vr, vp, self._scfg, self._cache, self.cfg.policy, main_tail=tail)
         if res.allowed is not None and not bool(np.all(res.allowed)):
             self._stats["main_tail_rule"] += 1
-        res, traj = self._feasible(res, vm, vr, vp)
+        res, traj = self._feasible(res, vm, vr, vp, _tracked_pred(pred))
         order = res.order
         ms = res.elapsed_s * 1e3
         self._stats["decisions"] += 1
@@ -599,12 +599,17 @@ class RampController:
         by = {o.vid: o for o in main + ramp}
         return [Member(vid, by[vid].origin, by[vid].length, v0[vid]) for vid in order]
 
-    def _feasible(self, res: SearchResult, vm: list[Veh], vr: list[Veh], vp: Veh | None) -> tuple[SearchResult, dict]:
+    def _feasible(
+        self, res: SearchResult, vm: list[Veh], vr: list[Veh], vp: Veh | None, pred: Pred | None
+    ) -> tuple[SearchResult, dict]:
         """Eq. 3 holds Gap_min as a hard constraint, and fuel alone favours orders that cut gaps:
         take the cheapest allowed order whose predicted plan keeps Gap_min over the tracker's check
         horizon (receding.find_violations), trying at most `order_checks` of them in score order;
         if none does, the cheapest (the tracker re-solves it). Returns the result with that choice
-        and the chosen order's predicted trajectory."""
+        and the chosen order's predicted trajectory.
+
+        vp: the predecessor as scored (in the plan's cost only within the lead range); pred: as the
+        tracker checks it (always, at constant speed)."""
         chosen = res.chosen
         if self.cfg.order_checks > 0 and res.policy == "optimal" and len(res.patterns) > 1:
             score = res.score_ml if res.allowed is None else np.where(res.allowed, res.score_ml, np.inf)
@@ -615,8 +620,7 @@ class RampController:
             ranked = ranked[:k]
             steps = int(round(self._tcfg.check_horizon_s / self._scfg.dt))
             S = rollout_positions([res.patterns[i] for i in ranked], vm, vr, vp, self._scfg, steps, self._cache)
-            pred = None if vp is None else Pred(vp.vid, vp.origin, vp.s, vp.v, vp.length)
-            pred_s = None if vp is None else vp.s + vp.v * self._scfg.dt * np.arange(S.shape[0])
+            pred_s = None if pred is None else pred.s + pred.v * self._scfg.dt * np.arange(S.shape[0])
             by = {x.vid: x for x in vm + vr}
             for j, i in enumerate(ranked):
                 members = [Member(v, by[v].origin, by[v].length, by[v].v_gap) for v in res.orders[i]]
@@ -785,10 +789,7 @@ class RampController:
         obs = [self._known[m.vid] for m in g.members]
         s = np.array([o.s for o in obs])
         v = np.array([o.v for o in obs])
-        p = self._predecessor({m.vid for m in g.members}, float(s.max()))
-        pred = None if p is None else Pred(p.vid, p.origin if not (p.origin == "ramp" and p.s >= 0) else "main",
-                                           p.s, p.v, p.length)
-        u, ev = g.tracker.step(t, s, v, pred)
+        u, ev = g.tracker.step(t, s, v, _tracked_pred(self._predecessor({m.vid for m in g.members}, float(s.max()))))
         for e in ev:
             name = type(e).__name__
             key = {"Resolved": "resolves", "Unsatisfiable": "unsatisfiable", "ConstraintViolation": "violations_now"}[name]
@@ -878,6 +879,14 @@ class RampController:
             return frozenset()
         ids = [m.vid for m in self._groups[gid].members]
         return frozenset(ids[ids.index(vid) + 1:])
+
+
+def _tracked_pred(p: VehicleObs | None) -> Pred | None:
+    """The predecessor as the group's tracker sees it; a ramp vehicle past the merge point is in
+    the mainline's lane."""
+    if p is None:
+        return None
+    return Pred(p.vid, "main" if p.origin == "ramp" and p.s >= 0 else p.origin, p.s, p.v, p.length)
 
 
 def _admitted(xs: list[VehicleObs], safe) -> list[VehicleObs]:

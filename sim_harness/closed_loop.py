@@ -536,9 +536,10 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     def drain_v2x(self, step: int) -> list[tuple]:
         """The commands whose downlink fate is known by this step (recording only), from the same
         seeded link model: (kind, vid, seq, sent_t, delivered_t or None if lost). A delivered one is
-        logged at the step its agent takes it in, delivered_t = that step's time in lockstep (as BSMs
-        at the RSU: the latency is the command's age when applied), the drawn arrival in realtime;
-        a lost one at once.
+        logged once its agent has taken it in (at that step's frame, or the next one's for a command
+        taken in at the step it was issued), delivered_t = that step's time in lockstep (as BSMs at
+        the RSU: the latency is the command's age when applied), the drawn arrival in realtime; a lost
+        one at once.
 
         Lockstep: first wait until every command of the last decision (its Tick(act) lists them) is in,
         so each step records the same commands run after run (the batched commands may still be in

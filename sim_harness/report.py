@@ -125,12 +125,13 @@ def _policy(run_dir: Path, summary: dict) -> str:
 
 
 def _demand_of(run_dir: Path) -> str | None:
-    """The run's scenario settings as config.toml resolved them ([scenario] and run.scale_phases),
-    as one comparable string; None when config.toml cannot be read."""
+    """The run's scenario settings as config.toml resolved them ([scenario], phases scaled or not,
+    without its description), as one comparable string; None when config.toml cannot be read."""
     try:
-        conf = tomllib.loads((run_dir / "config.toml").read_text())
-        return json.dumps([conf["scenario"], conf["run"].get("scale_phases", False)], sort_keys=True)
-    except (OSError, ValueError, KeyError, TypeError):
+        sc = dict(tomllib.loads((run_dir / "config.toml").read_text())["scenario"])
+        sc.pop("description", None)
+        return json.dumps(sc, sort_keys=True)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
 
 
@@ -157,8 +158,8 @@ def collect(paths: list[str | Path]) -> Collected:
     col = Collected()
     seen: dict[tuple, Path] = {}
     demand: dict[tuple[str, float], tuple[str | None, Path]] = {}
-    skipped = {"partial": [], "impaired": [], "drill": [], "rsu_down": [], "duplicate": [], "unreadable": [],
-               "unfinished": unfinished}
+    skipped = {"partial": [], "impaired": [], "drill": [], "rsu_down": [], "order_checks": [], "duplicate": [],
+               "unreadable": [], "unfinished": unfinished}
     for d in dict.fromkeys(found):
         try:
             s = json.loads((d / "summary.json").read_text())
@@ -181,9 +182,12 @@ def collect(paths: list[str | Path]) -> Collected:
         if _rsu_down(s):
             skipped["rsu_down"].append(d)
             continue
+        if _strategy_options(d).get("order_checks", 0):
+            skipped["order_checks"].append(d)
+            continue
         dem = _demand_of(d)
-        first = demand.setdefault((run.scenario, run.duration_s), (dem, d))
-        if None not in (dem, first[0]) and dem != first[0]:
+        first = demand.setdefault((run.scenario, run.duration_s), (dem, d)) if dem is not None else None
+        if first is not None and dem != first[0]:
             raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "
                             "scenario settings (config.toml [scenario] and scale_phases; give a changed copy its own name)",
                             f"{first[1]} and {d}, which differ")
@@ -196,6 +200,7 @@ def collect(paths: list[str | Path]) -> Collected:
     why = {"partial": "interrupted or failed (run.partial)", "impaired": "impaired communication (see ecoramp study)",
            "drill": "robustness drill (a killed or frozen agent, a killed RSU)",
            "rsu_down": "the RSU was down for part of the run (see summary.json robustness)",
+           "order_checks": "merge orders checked for Gap_min (--opt order_checks; the paper's choice is by fuel alone)",
            "duplicate": "same scenario, strategy, seed and duration as another run", "unreadable": "unreadable summary.json",
            "unfinished": "no summary.json (stopped while it started)"}
     for k, ds in skipped.items():

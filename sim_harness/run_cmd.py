@@ -23,7 +23,7 @@ from messages.errors import SEED_MAX, UserError, is_seed
 
 from .scenario import BUILTIN, load_scenario
 from .strategies import STRATEGIES, add_strategy_arguments
-from .sumo import STEP_MIN_S
+from .sumo import STEP_MIN_S, whole_steps
 
 
 def _float(name: str, text: str, *, lo: float | None = None, hi: float | None = None, strict: bool = True) -> float:
@@ -119,6 +119,8 @@ def main(args: argparse.Namespace) -> int:
         duration = _float("--duration", args.duration, lo=0.0)
         if duration < step:
             raise UserError("--duration", f"at least one step ({step:g} s)", args.duration)
+        if not whole_steps(duration, step):
+            raise UserError("--duration", f"a whole number of steps ({step:g} s)", args.duration)
         scenario = scenario.with_duration(duration, scale=args.scale_phases)
     elif args.scale_phases:
         raise UserError("--scale-phases", "to be used with --duration")

@@ -154,7 +154,7 @@ def format_table(summary: dict) -> str:
     s = summary["safety"]
     rp = summary["ramp"]
     dm = summary.get("demand", {})
-    head = (f"{r['scenario']} / {r['strategy']} / seed {r['seed']} / {r['simulated_s']:.0f} s simulated"
+    head = (f"{r['scenario']} / {r['strategy']} / seed {r['seed']} / {r['simulated_s']:g} s simulated"
             f" in {r['wall_s']:.1f} s{'  [PARTIAL: interrupted]' if r.get('partial') else ''}")
 
     def f(x, fmt="{:8.2f}"):

@@ -72,7 +72,7 @@ from messages.impairment import JITTER_DISTS, LOSS_MODELS
 from messages.schema import CMD_VALIDITY_MAX_S
 
 from .interrupts import signals_held
-from .sumo import STEP_MIN_S, STEP_RULE, step_ok
+from .sumo import STEP_MIN_S, STEP_RULE, step_ok, whole_steps
 
 # part of every run key: bump when the meaning of a resolved config changes, or what a run of it does
 # (2: under RSU control includes fallback steps -- metric and lane discipline -- so impaired runs differ)
@@ -302,6 +302,8 @@ def parse_study(text: str, path: Path) -> Study:
     if "duration_s" not in st and scale:
         raise UserError("study.scale_phases", "to be used with study.duration_s", scale)
     duration = _number("study.duration_s", st["duration_s"], step) if "duration_s" in st else None
+    if duration is not None and not whole_steps(duration, step):
+        raise UserError("study.duration_s", f"a whole number of steps ({step:g} s)", duration)
     scenarios = []
     for spec in specs:
         if spec.endswith(".toml") and not Path(spec).is_absolute():

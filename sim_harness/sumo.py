@@ -20,6 +20,13 @@ STEP_MIN_S = 0.001  # s; SUMO refuses a shorter --step-length ("the minimum step
 STEP_RULE = f"a step in [{STEP_MIN_S:g}, 1] s, whole ms that divide 1 s (0.05, 0.1, 0.2, 0.5, 1, ...)"
 
 
+def whole_steps(duration_s: float, step_s: float) -> bool:
+    """Whether a duration is a whole number of steps (else the run would end on another time than
+    the one it reports)."""
+    n = duration_s / step_s
+    return abs(n - round(n)) < 1e-6
+
+
 def step_ok(step_s: float) -> bool:
     """Whether a step length is allowed here: SUMO counts time in whole ms, and the metrics sample
     every second, on a step."""

@@ -503,6 +503,8 @@ def test_every_summary_key_is_explained_in_the_readme(ideal):
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     table = readme.split("### What `summary.json` holds", 1)[1].split("\n## ", 1)[0]
+    rows = table.split("\n| key |", 1)[1].split("\n\n", 1)[0].splitlines()
+    assert all(r.startswith("|") and r.endswith("|") for r in rows[1:]), "a table row broken over lines"
     named = set(re.findall(r"`([a-z0-9_]+)", table)) | {"overall", "mainline", "ramp"}
     _, s = ideal
     keys = {k for sec in s.values() for k in sec}

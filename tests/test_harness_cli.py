@@ -24,6 +24,8 @@ from sim_harness.scenario import load_scenario, scenario_from_dict
     (["--scenario", "scenario1", "--strategy", "teleport"], "--strategy"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--duration", "-5"], "--duration"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--duration", "soon"], "--duration"),
+    # 1.26 s would run 13 steps (1.3 s) and report 1.26
+    (["--scenario", "scenario1", "--strategy", "no_control", "--duration", "1.26"], "whole number of steps"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--seed", "x"], "--seed"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0"], "--step"),
     (["--scenario", "scenario1", "--strategy", "no_control", "--step", "0.0002"], ">= 0.001"),  # SUMO's least

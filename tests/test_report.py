@@ -164,6 +164,20 @@ def test_collect_skips_unfinished_runs_and_refuses_mixed_scenario_settings(runs,
         with pytest.raises(UserError, match="scenario settings") as exc:
             collect([dirs["nc1"], other])
         assert str(dirs["nc1"]) in str(exc.value) and str(other) in str(exc.value)
+    # the same demand under another description is the same experiment
+    same = tmp_path / "nc2_described"
+    shutil.copytree(dirs["nc2"], same)
+    conf = (same / "config.toml").read_text()
+    (same / "config.toml").write_text(conf.replace('description = "', 'description = "a copy: ', 1))
+    assert sorted(r.seed for r in collect([dirs["nc1"], same]).runs) == [1, 2]
+    # merge orders checked for Gap_min are not the paper's choice: left out, and said so
+    checked = tmp_path / "oc_checked"
+    shutil.copytree(dirs["oc1"], checked)
+    conf = (checked / "config.toml").read_text()
+    assert "order_checks = 0\n" in conf  # resolved, with its default
+    (checked / "config.toml").write_text(conf.replace("order_checks = 0\n", "order_checks = 8\n", 1))
+    col = collect([dirs["nc1"], checked])
+    assert [r.path for r in col.runs] == [dirs["nc1"]] and any("order_checks" in n for n in col.notes)
 
 
 def test_report_errors_are_one_line(tmp_path, capsys):

@@ -244,6 +244,29 @@ def test_the_decision_takes_the_cheapest_order_whose_plan_keeps_gap_min():
         ControlConfig(order_checks=-1)
 
 
+def test_the_gap_check_of_the_choice_sees_the_predecessor_the_tracker_checks():
+    # README's pair: ramp first is cheaper (174.1 against 182.3 mL) and its plan breaks Gap_min behind
+    # the ramp car; main first keeps it. A slow car 60 m ahead, beyond the lead range (not in the plan's
+    # cost), is still a constraint of the tracker: main first then breaks Gap_min behind it too.
+    from rsu.receding import Pred
+
+    ctl = RampController(ControlConfig(order_checks=8))
+    vm, vr = [Veh("m0", "main", -260.0, 30.0, 5.0, 30.0)], [Veh("r0", "ramp", -200.0, 15.0, 5.0, 15.0)]
+    res = search(vm, vr, None, ctl._scfg, ctl._cache)
+    assert res.pattern == "rm" and res.fuel_ml[res.patterns.index("mr")] > res.fuel_ml[res.chosen]
+    k_check = round(ctl.cfg.check_horizon_s / DT)
+    plans = {e[0]: e for e in _brute_force(vm, vr, None, ctl._scfg, with_positions=True)}
+    assert not _keeps_gap_min(plans["rm"][3], plans["rm"][4], k_check)
+    assert _keeps_gap_min(plans["mr"][3], plans["mr"][4], k_check)
+    assert ctl._feasible(res, vm, vr, None, None)[0].pattern == "mr"
+    slow = Pred("p", "main", 60.0, 2.0, 5.0)
+    s_p = slow.s + slow.v * DT * np.arange(k_check + 1)
+    gap = s_p - slow.length - plans["mr"][4][: k_check + 1, 0]  # m0 right behind it in order mr
+    assert (gap < 2.0 * 30.0).any()  # the oracle: order mr breaks Gap_min behind the slow car
+    got, _ = ctl._feasible(res, vm, vr, None, slow)
+    assert got.pattern == "rm" and ctl.stats()["order_gap_none"] == 1  # neither keeps it: the cheapest
+
+
 @pytest.mark.parametrize("M,N", [(2, 2), (3, 3), (1, 4)])
 def test_progress_penalty_scores_equal_progress(M, N):
     # brute-force positions: score = fuel + cruise fuel per m x shortfall against n x v_desired x horizon

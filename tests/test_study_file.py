@@ -76,6 +76,7 @@ def test_bad_sweep_field_is_named(tmp_path, extra, field, fragment):
         (BASE.replace('"ramp_metering"]', '"warp_drive"]'), "study.strategies"),
         (BASE.replace('scenario = "scenario1"', 'scenario = "nowhere.toml"'), "study.scenario"),
         (BASE.replace("duration_s = 30", "duration_s = -1"), "study.duration_s"),
+        (BASE.replace("duration_s = 30", "duration_s = 30.05"), "study.duration_s"),  # not whole 0.1 s steps
         (BASE.replace("[options]", "[study2]"), "study2"),
         (BASE + "colour = 1\n", "options.colour"),
         (BASE.replace('placement = "pooled"', 'placement = ["pooled"]'), "options.placement"),
