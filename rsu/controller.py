@@ -604,7 +604,7 @@ class RampController:
     ) -> tuple[SearchResult, dict]:
         """Eq. 3 holds Gap_min as a hard constraint, and fuel alone favours orders that cut gaps:
         take the cheapest allowed order whose predicted plan keeps Gap_min over the tracker's check
-        horizon (receding.find_violations), trying at most `order_checks` of them in score order;
+        horizon (receding.keeps_gap_min), trying at most `order_checks` of them in score order;
         if none does, the cheapest (the tracker re-solves it). Returns the result with that choice
         and the chosen order's predicted trajectory.
 

@@ -139,7 +139,7 @@ def collect(paths: list[str | Path]) -> Collected:
     """Finished, unimpaired runs under the given paths (one per scenario/strategy/seed/duration).
 
     Two runs of one scenario name and duration must have the same scenario settings (a changed
-    copy of a scenario file, or scale_phases on in one and off in the other, is another experiment)."""
+    copy of a scenario file, or phases scaled in one and cut in the other, is another experiment)."""
     found: list[Path] = []
     unfinished: list[Path] = []
     for p in paths:
@@ -189,7 +189,7 @@ def collect(paths: list[str | Path]) -> Collected:
         first = demand.setdefault((run.scenario, run.duration_s), (dem, d)) if dem is not None else None
         if first is not None and dem != first[0]:
             raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "
-                            "scenario settings (config.toml [scenario] and scale_phases; give a changed copy its own name)",
+                            "scenario settings (config.toml [scenario]; give a changed copy of a scenario its own name)",
                             f"{first[1]} and {d}, which differ")
         k = (run.scenario, run.strategy, run.policy, run.seed, run.duration_s)
         if k in seen:
