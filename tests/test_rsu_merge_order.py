@@ -230,7 +230,7 @@ def test_the_decision_takes_the_cheapest_order_whose_plan_keeps_gap_min():
         dec = [e for e in out.events if isinstance(e, Decision)]
         if not dec or len(formed[0].main) != M or not formed[0].main:
             continue  # every mainline vehicle a member: the tail rule is off, no predecessor
-        assert ctl.stats()["main_tail_rule"] == 0
+        assert ctl.stats()["main_tail_rule"] == 0 and formed[0].predecessor is None
         main = [Veh(vid, "main", veh[vid][1], veh[vid][2], 5.0, veh[vid][2]) for vid in formed[0].main]
         ramp = [Veh(vid, "ramp", veh[vid][1], veh[vid][2], 5.0, veh[vid][2]) for vid in formed[0].ramp]
         ranked = sorted(_brute_force(main, ramp, None, scfg, with_positions=True), key=lambda e: (e[1], e[0]))
