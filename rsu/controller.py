@@ -613,11 +613,10 @@ class RampController:
         chosen = res.chosen
         if self.cfg.order_checks > 0 and res.policy == "optimal" and len(res.patterns) > 1:
             score = res.score_ml if res.allowed is None else np.where(res.allowed, res.score_ml, np.inf)
-            k = self.cfg.order_checks
-            top = np.argsort(score, kind="stable")[: k + 1].tolist()
-            ranked = [chosen] + sorted((i for i in top if i != chosen and np.isfinite(score[i])),
-                                       key=lambda i: (score[i], res.patterns[i]))
-            ranked = ranked[:k]
+            # patterns are sorted (enumerate_patterns): a stable sort breaks ties as the search does
+            ranked = [chosen] + [i for i in np.argsort(score, kind="stable").tolist()
+                                 if i != chosen and np.isfinite(score[i])]
+            ranked = ranked[: self.cfg.order_checks]
             steps = int(round(self._tcfg.check_horizon_s / self._scfg.dt))
             S = rollout_positions([res.patterns[i] for i in ranked], vm, vr, vp, self._scfg, steps, self._cache)
             pred_s = None if pred is None else pred.s + pred.v * self._scfg.dt * np.arange(S.shape[0])

@@ -218,6 +218,12 @@ class _SizeGains:
     Fw: np.ndarray  # (O, n)
     KxT: np.ndarray = None  # (O, 2n, n): (K T)' with T = C of eq. 2, for the batched product
 
+    def subset(self, patterns: Sequence[str]) -> _SizeGains:
+        """The gains of these patterns only (in this order)."""
+        at = {p: i for i, p in enumerate(self.patterns)}
+        sel = [at[p] for p in patterns]
+        return _SizeGains(list(patterns), self.order_idx[sel], self.K[sel], self.Fr[sel], self.Fw[sel], self.KxT[sel])
+
     def __post_init__(self) -> None:
         if self.KxT is None:
             n = self.K.shape[1]
@@ -551,9 +557,7 @@ def search(
 def _gather_one(pattern: str, lead: bool, n: int, cfg: SearchConfig, cache: PatternCache | None) -> _SizeGains:
     M, N = pattern.count("m"), pattern.count("r")
     if cache is not None:
-        size, _ = cache.get(M, N, lead, cfg)
-        o = size.patterns.index(pattern)
-        return _SizeGains([pattern], size.order_idx[o : o + 1], size.K[o : o + 1], size.Fr[o : o + 1], size.Fw[o : o + 1])
+        return cache.get(M, N, lead, cfg)[0].subset([pattern])
     return _build_one(pattern, lead, cfg)
 
 
@@ -593,9 +597,7 @@ def rollout_positions(
             out[:, :, o] = predict_order(pat, main, ramp, pred, cfg)["s"][: steps + 1]
         return out
     size = (cache if cache is not None else PatternCache()).get(len(main), len(ramp), pred is not None, cfg)[0]
-    at = {p: i for i, p in enumerate(size.patterns)}
-    sel = [at[p] for p in patterns]
-    gains = _SizeGains(list(patterns), size.order_idx[sel], size.K[sel], size.Fr[sel], size.Fw[sel], size.KxT[sel])
+    gains = size.subset(patterns)
     arr = _vehicle_arrays(main, ramp)
     _, r = _initial_and_reference(gains.order_idx, arr, pred, cfg)
     _forward_batch(gains, gains.order_idx, arr, r, pred, cfg, record=out)

@@ -102,12 +102,17 @@ def _drill(run_dir: Path, summary: dict) -> bool:
     return any(isinstance(opts.get(k), (int, float)) and opts[k] >= 0 for k in DRILL_OPTIONS)
 
 
-def _strategy_options(run_dir: Path) -> dict:
-    """The run's resolved strategy options, from its config.toml ({} if unreadable)."""
+def _config(run_dir: Path) -> dict:
+    """The run's config.toml ({} if unreadable)."""
     try:
-        return tomllib.loads((run_dir / "config.toml").read_text()).get("strategy_options", {})
+        return tomllib.loads((run_dir / "config.toml").read_text())
     except (OSError, tomllib.TOMLDecodeError):
         return {}
+
+
+def _strategy_options(run_dir: Path) -> dict:
+    """The run's resolved strategy options, from its config.toml ({} if unreadable)."""
+    return _config(run_dir).get("strategy_options", {})
 
 
 def _rsu_down(summary: dict) -> bool:
@@ -127,12 +132,10 @@ def _policy(run_dir: Path, summary: dict) -> str:
 def _demand_of(run_dir: Path) -> str | None:
     """The run's scenario settings as config.toml resolved them ([scenario], phases scaled or not,
     without its description), as one comparable string; None when config.toml cannot be read."""
-    try:
-        sc = dict(tomllib.loads((run_dir / "config.toml").read_text())["scenario"])
-        sc.pop("description", None)
-        return json.dumps(sc, sort_keys=True)
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+    sc = _config(run_dir).get("scenario")
+    if not isinstance(sc, dict):
         return None
+    return json.dumps({k: v for k, v in sc.items() if k != "description"}, sort_keys=True)
 
 
 def collect(paths: list[str | Path]) -> Collected:
