@@ -375,8 +375,9 @@ class CandidateScore(_Validated, frozen=True, kw_only=True, forbid_unknown_field
     """One scored merge order. Order is kept inside each lane, so an interleaving pattern of
     'M' (next mainline vehicle) and 'R' (next ramp vehicle) with the group's lane lists fixes it.
 
-    fuel_ml: group fuel over the horizon (mL, eq. 8 integrated); feasible: the LQ plan met the
-    acceleration bounds and gaps.
+    fuel_ml: group fuel over the horizon (mL, eq. 8 integrated); feasible: the order may be chosen
+    (false: barred by the main-tail rule, or its predicted plan broke Gap_min when `order_checks`
+    tried it; orders not tried count as feasible).
     """
 
     pattern: Annotated[str, Meta(max_length=ORDER_MAX, pattern=PATTERN_PATTERN)]

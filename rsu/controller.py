@@ -145,6 +145,8 @@ class Decision:
     predicted_v: dict[str, np.ndarray]  # vid -> (K+1,) m/s
     score_ml: tuple[float, ...]  # per order, what the choice minimised (merge_order.search)
     chosen_score_ml: float
+    # per order: allowed (the main-tail rule) and, if order_checks tried it, its plan kept Gap_min
+    feasible: tuple[bool, ...]
 
 
 @dataclass(frozen=True)
@@ -581,7 +583,7 @@ class RampController:
         res = search(vm, vr, vp, self._scfg, self._cache, self.cfg.policy, main_tail=tail)
         if res.allowed is not None and not bool(np.all(res.allowed)):
             self._stats["main_tail_rule"] += 1
-        res, traj = self._feasible(res, vm, vr, vp, _tracked_pred(pred))
+        res, traj, feasible = self._feasible(res, vm, vr, vp, _tracked_pred(pred))
         order = res.order
         ms = res.elapsed_s * 1e3
         self._stats["decisions"] += 1
@@ -594,23 +596,25 @@ class RampController:
             float(res.fuel_ml[res.chosen]), ms, res.cache_hit, traj["t"],
             {vid: traj["s"][:, i] for i, vid in enumerate(order)},
             {vid: traj["v"][:, i] for i, vid in enumerate(order)},
-            tuple(float(f) for f in res.score_ml), float(res.score_ml[res.chosen]),
+            tuple(float(f) for f in res.score_ml), float(res.score_ml[res.chosen]), feasible,
         ))
         by = {o.vid: o for o in main + ramp}
         return [Member(vid, by[vid].origin, by[vid].length, v0[vid]) for vid in order]
 
     def _feasible(
         self, res: SearchResult, vm: list[Veh], vr: list[Veh], vp: Veh | None, pred: Pred | None
-    ) -> tuple[SearchResult, dict]:
+    ) -> tuple[SearchResult, dict, tuple[bool, ...]]:
         """Eq. 3 holds Gap_min as a hard constraint, and fuel alone favours orders that cut gaps:
         take the cheapest allowed order whose predicted plan keeps Gap_min over the tracker's check
         horizon (receding.keeps_gap_min), trying at most `order_checks` of them in score order;
-        if none does, the cheapest (the tracker re-solves it). Returns the result with that choice
-        and the chosen order's predicted trajectory.
+        if none does, the cheapest (the tracker re-solves it). Returns the result with that choice,
+        the chosen order's predicted trajectory and, per order, whether it is allowed and (if
+        checked) kept Gap_min.
 
         vp: the predecessor as scored (in the plan's cost only within the lead range); pred: as the
         tracker checks it (always, at constant speed)."""
         chosen = res.chosen
+        feasible = [True] * len(res.patterns) if res.allowed is None else [bool(a) for a in res.allowed]
         if self.cfg.order_checks > 0 and res.policy == "optimal" and len(res.patterns) > 1:
             score = res.score_ml if res.allowed is None else np.where(res.allowed, res.score_ml, np.inf)
             # patterns are sorted (enumerate_patterns): a stable sort breaks ties as the search does
@@ -623,14 +627,16 @@ class RampController:
             by = {x.vid: x for x in vm + vr}
             for j, i in enumerate(ranked):
                 members = [Member(v, by[v].origin, by[v].length, by[v].v_gap) for v in res.orders[i]]
-                if keeps_gap_min(S[:, :, j], members, pred, pred_s, self._tcfg):
+                if not keeps_gap_min(S[:, :, j], members, pred, pred_s, self._tcfg):
+                    feasible[i] = False
+                else:
                     if i != chosen:
                         self._stats["order_gap_skips"] += 1
                         res = replace(res, chosen=i)
                     break
             else:
                 self._stats["order_gap_none"] += 1
-        return res, predict_order(res.pattern, vm, vr, vp, self._scfg, self._cache)
+        return res, predict_order(res.pattern, vm, vr, vp, self._scfg, self._cache), tuple(feasible)
 
     def _may_form(self, lead: VehicleObs) -> bool:
         """Safe admission of the ramp leader: wait (it drives on its own) while its barrier to
@@ -712,7 +718,7 @@ class RampController:
                                    float(traj["fuel_ml"]), 0.0, True, traj["t"],
                                    {vid: traj["s"][:, i] for i, vid in enumerate(order)},
                                    {vid: traj["v"][:, i] for i, vid in enumerate(order)},
-                                   (float(traj["score_ml"]),), float(traj["score_ml"])))
+                                   (float(traj["score_ml"]),), float(traj["score_ml"]), (True,)))
         g.members = members
         g.tracker = GroupTracker(g.gid, members, self._tcfg)
 

@@ -23,6 +23,7 @@ import queue
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from messages.cli import ignore_terminal_interrupt_if_child, process_main, standalone, stop_on_signals
@@ -321,13 +322,7 @@ class RsuNode:
                                 l_main=max(0.0, ev.main_buffer[1] - ev.main_buffer[0]))
             self._pub_group.put(msg)
         elif isinstance(ev, Decision):
-            ranked = ranked_orders(ev)
-            cands = [CandidateScore(pattern=self.core.pattern(ev.orders[i]), fuel_ml=max(0.0, ev.fuel_ml[i]),
-                                    feasible=True) for i in ranked]
-            msg = PlanAnnounce(group_id=ev.group_id, sim_time=ev.t, order=list(ev.chosen),
-                               fuel_ml=max(0.0, ev.chosen_fuel_ml), n_candidates=len(ev.orders), candidates=cands,
-                               horizon_s=self.core.ctrl.cfg.horizon_s, dt=self.dt)
-            self._pub_plan.put(msg)
+            self._pub_plan.put(plan_message(ev, self.core.pattern, self.core.ctrl.cfg.horizon_s, self.dt))
         if self._decisions is not None and isinstance(ev, (GroupFormed, Decision, VehicleDropped)):
             self._decisions.write(json.dumps(event_record(ev), sort_keys=True) + "\n")
 
@@ -496,8 +491,21 @@ def _quantile(xs: list[float], q: float) -> float | None:
 
 
 def ranked_orders(ev: Decision) -> list[int]:
-    """Indices of the decision's best CANDIDATES_MAX orders, by the score the choice minimised."""
-    return sorted(range(len(ev.orders)), key=lambda i: (ev.score_ml[i], i))[:CANDIDATES_MAX]
+    """Indices of the decision's best CANDIDATES_MAX orders, by the score the choice minimised;
+    the chosen one always among them (it need not be the cheapest: see RampController._feasible)."""
+    ranked = sorted(range(len(ev.orders)), key=lambda i: (ev.score_ml[i], i))[:CANDIDATES_MAX]
+    chosen = ev.orders.index(ev.chosen)
+    if chosen not in ranked:
+        ranked[-1] = chosen
+    return ranked
+
+
+def plan_message(ev: Decision, pattern: Callable[[tuple[str, ...]], str], horizon_s: float, dt: float) -> PlanAnnounce:
+    """The PlanAnnounce of a decision: its best orders (ranked_orders), each with its fuel and feasibility."""
+    cands = [CandidateScore(pattern=pattern(ev.orders[i]), fuel_ml=max(0.0, ev.fuel_ml[i]), feasible=ev.feasible[i])
+             for i in ranked_orders(ev)]
+    return PlanAnnounce(group_id=ev.group_id, sim_time=ev.t, order=list(ev.chosen), fuel_ml=max(0.0, ev.chosen_fuel_ml),
+                        n_candidates=len(ev.orders), candidates=cands, horizon_s=horizon_s, dt=dt)
 
 
 def event_record(ev: object) -> dict:

@@ -333,3 +333,27 @@ def test_the_tracker_takes_the_predecessor_into_its_cost_exactly_when_the_search
         tr = GroupTracker(1, [Member("r1", "ramp", 5.0, 15.0), Member("m1", "main", 5.0, 35.0)], tc)
         driven = tr._lead_decision(np.array([r1.s, m1.s]), Pred("p", "main", p.s, p.v, 5.0))
         assert scored == driven == (gap < rng), gap
+
+
+def test_the_plan_announcement_keeps_the_chosen_order_and_says_which_orders_were_feasible():
+    # 70 orders, the chosen one the dearest (order_checks passed over the others): beyond the 64 best
+    # by score, it is still announced; feasibility goes out per order; the wire reads back with msgpack
+    import msgpack
+
+    from messages.codec import encode
+    from messages.schema import CANDIDATES_MAX
+    from rsu.controller import Decision
+    from rsu.process import plan_message
+
+    n = CANDIDATES_MAX + 6
+    orders = tuple((f"m{i}", f"r{i}") for i in range(n))
+    fuel = tuple(100.0 + i for i in range(n))
+    feasible = tuple(i % 3 != 0 for i in range(n))
+    ev = Decision(12.5, 4, "trigger", "optimal", orders, fuel, orders[-1], fuel[-1], 1.0, False, np.zeros(1),
+                  {}, {}, fuel, fuel[-1], feasible)
+    wire = msgpack.unpackb(encode(plan_message(ev, lambda o: "MR", 20.0, 0.1)))
+    cands = wire["candidates"]
+    assert len(cands) == CANDIDATES_MAX and wire["n_candidates"] == n
+    assert [c["fuel_ml"] for c in cands] == [100.0 + i for i in range(CANDIDATES_MAX - 1)] + [fuel[-1]]
+    assert [c["feasible"] for c in cands] == [i % 3 != 0 for i in range(CANDIDATES_MAX - 1)] + [feasible[-1]]
+    assert wire["order"] == ["m69", "r69"] and wire["fuel_ml"] == fuel[-1]

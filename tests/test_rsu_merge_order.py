@@ -237,6 +237,11 @@ def test_the_decision_takes_the_cheapest_order_whose_plan_keeps_gap_min():
         ok = [e for e in ranked[: ccfg.order_checks] if _keeps_gap_min(e[3], e[4], k_check)]
         want = ok[0] if ok else ranked[0]
         assert dec[0].chosen == tuple(x.vid for x in want[3])
+        # announced per order: broke Gap_min if tried (up to the chosen one), else feasible
+        tried = ranked[: ranked.index(want) + 1] if ok else ranked[: ccfg.order_checks]
+        flags = dict(zip(dec[0].orders, dec[0].feasible))
+        for e in ranked:
+            assert flags[tuple(x.vid for x in e[3])] == (e not in tried or e is want and bool(ok))
         used += 1
         skipped += want is not ranked[0]
     assert used >= 6 and skipped >= 1, (used, skipped)
@@ -258,13 +263,15 @@ def test_the_gap_check_of_the_choice_sees_the_predecessor_the_tracker_checks():
     plans = {e[0]: e for e in _brute_force(vm, vr, None, ctl._scfg, with_positions=True)}
     assert not _keeps_gap_min(plans["rm"][3], plans["rm"][4], k_check)
     assert _keeps_gap_min(plans["mr"][3], plans["mr"][4], k_check)
-    assert ctl._feasible(res, vm, vr, None, None)[0].pattern == "mr"
+    got, _, feasible = ctl._feasible(res, vm, vr, None, None)
+    assert got.pattern == "mr" and dict(zip(res.patterns, feasible)) == {"rm": False, "mr": True}
     slow = Pred("p", "main", 60.0, 2.0, 5.0)
     s_p = slow.s + slow.v * DT * np.arange(k_check + 1)
     gap = s_p - slow.length - plans["mr"][4][: k_check + 1, 0]  # m0 right behind it in order mr
     assert (gap < 2.0 * 30.0).any()  # the oracle: order mr breaks Gap_min behind the slow car
-    got, _ = ctl._feasible(res, vm, vr, None, slow)
+    got, _, feasible = ctl._feasible(res, vm, vr, None, slow)
     assert got.pattern == "rm" and ctl.stats()["order_gap_none"] == 1  # neither keeps it: the cheapest
+    assert feasible == (False, False)
 
 
 @pytest.mark.parametrize("M,N", [(2, 2), (3, 3), (1, 4)])

@@ -281,6 +281,9 @@ def test_main_tail_rule_picks_the_cheapest_order_ending_with_a_mainline_vehicle(
     ends_m = [i for i, p in enumerate(tail.patterns) if p.endswith("m")]
     assert tail.pattern.endswith("m")
     assert tail.chosen == min(ends_m, key=lambda i: (tail.fuel_ml[i], tail.patterns[i]))
+    ctl = RampController(ControlConfig())
+    _, _, feasible = ctl._feasible(tail, main, ramp, None, None)  # as announced: a barred order is not feasible
+    assert feasible == tuple(p.endswith("m") for p in tail.patterns)
     assert search([], ramp, None, cfg, main_tail=True).allowed is None  # no mainline member: the rule is off
 
 
