@@ -23,6 +23,7 @@ from typing import Any, Callable, Generic, Literal, TypeVar
 import zenoh
 
 from messages import keys
+from messages.clock import WallClock
 from messages.codec import RejectCounter, decode, decode_as, encode, stream_meta
 from messages.errors import CodecError
 from messages.impairment import ImpairedInbox, LinkCounters, LinkModel
@@ -214,7 +215,8 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
 
     Each decoded message counts as received, then the model drops it or holds it until due:
     clock "sim" (lockstep): due = the message's sim send time + delay, deadline = valid_until;
-    clock "wall" (realtime): due = receipt (time.monotonic) + delay, deadline shifted alike.
+    clock "wall" (realtime): due = receipt + delay on `wall` (the run's wall-paced sim clock, so the
+    delay and the validity stay sim seconds at any speed factor), deadline shifted alike.
     `pop_due(now)` returns due messages in (due, stream, seq) order; `wait_for(expect)` blocks
     until the given seqs have physically arrived (lockstep's Tick.expect / Sense.expect_cmd_seq).
     `keep_dropped`: `inbox.pop_dropped()` returns the messages the model dropped (for a recorder).
@@ -228,6 +230,7 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
         *,
         expect: type[M],
         clock: Literal["sim", "wall"] = "sim",
+        wall: WallClock | None = None,
         rejects: RejectCounter | None = None,
         counters: LinkCounters | None = None,
         check_key: bool = True,
@@ -236,8 +239,11 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
     ):
         if clock not in ("sim", "wall"):
             raise ValueError(f"clock must be 'sim' or 'wall', got {clock!r}")
+        if clock == "wall" and wall is None:
+            raise ValueError("clock 'wall' needs the run's WallClock (`wall`)")
         super().__init__(expect, rejects, check_key)
         self.clock = clock
+        self.wall = wall
         self.inbox: ImpairedInbox[M] = ImpairedInbox(model, counters, keep_dropped)
         # stream -> the last ARRIVED_KEEP seqs received (insertion-ordered): `wait_for` asks for the
         # seq itself, so one forged huge seq cannot make every later wait return at once
@@ -257,8 +263,8 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
                 return
             msg = got[1]
             stream, seq, sent, deadline = stream_meta(msg)
-            if self.clock == "wall":
-                now = time.monotonic()
+            if self.wall is not None and self.clock == "wall":
+                now = self.wall.now()
                 deadline = None if deadline is None else now + (deadline - sent)
                 sent = now
             held = self.inbox.push(msg, stream, seq, sent, deadline)
@@ -274,11 +280,11 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
             self.handler_failed(exc)
 
     def pop_due(self, now: float | None = None) -> list[M]:
-        """Messages due at `now` (sim s; for clock "wall" the default is time.monotonic())."""
+        """Messages due at `now` (sim s; for clock "wall" the default is the wall clock's now)."""
         if now is None:
-            if self.clock == "sim":
+            if self.wall is None or self.clock == "sim":
                 raise ValueError("pop_due needs `now` (sim time) with clock 'sim'")
-            now = time.monotonic()
+            now = self.wall.now()
         return self.inbox.pop_due(now)
 
     def received_seq(self, stream: str) -> int:

@@ -52,7 +52,7 @@ BSM_EXPIRY_S = 3.0  # s; a vehicle silent this long leaves the table (the contro
 LOCKSTEP_WAIT_S = 5.0  # s (wall) to wait for an expected BSM before counting it missing
 TIME_EPS = 1e-9  # s
 POLL_S = 0.001  # s (wall); realtime: how often the RSU looks for newly delivered BSMs
-BATCH_WAIT_S = 0.02  # s (wall); realtime: longest wait for the rest of a period's BSMs
+BATCH_WAIT_S = 0.02  # s (sim); realtime: longest wait for the rest of a period's BSMs
 WARM_UP_BUDGET_S = 2.5  # s (wall); realtime: gain-cache warm-up at start, inside the harness's start slack
 STATS_FILE = "rsu_stats.json"  # the first boot's; a restarted RSU's: stats_file(boot)
 STATS_EVERY_S = 1.0  # s (sim) between rsu_stats writes
@@ -212,7 +212,7 @@ class RsuNode:
         self._stats_due = 0.0  # sim s of the next rsu_stats write (every STATS_EVERY_S, and at close)
         self.bsms: ImpairedSubscriber[Bsm] = ImpairedSubscriber(
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
-            clock="sim" if self.lockstep else "wall", rejects=self.rejects, keep_dropped=bool(conf.get("record")),
+            clock="sim" if self.lockstep else "wall", wall=None if self.lockstep else self.clock, rejects=self.rejects, keep_dropped=bool(conf.get("record")),
         )
         # lockstep: the commands of a step go out as a burst; let Zenoh batch them (realtime keeps express)
         self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=not self.lockstep)
@@ -355,19 +355,19 @@ class RsuNode:
         dated by it (so their age at the agent is the downlink's delay alone)."""
         period = -math.inf  # sim time of the last period decided
         pending: float | None = None  # newest period seen, not yet decided
-        first_wall = 0.0
+        first_at = 0.0  # sim time the first BSM of the pending period was seen
         t_last = -math.inf  # the decision times, kept non-decreasing (the controller requires it)
         while not stop.wait(POLL_S):
             newest = self._deliver(None)
             if newest > period and (pending is None or newest > pending):
                 if pending is None:
-                    first_wall = time.monotonic()
+                    first_at = self.clock.now()
                 pending = newest
             if pending is None:
                 continue
             table = self.core.table
             complete = all(table.time(v) >= pending for v in table.vids())
-            if complete or time.monotonic() - first_wall >= BATCH_WAIT_S:
+            if complete or self.clock.now() - first_at >= BATCH_WAIT_S:
                 t_last = max(t_last, pending, self.clock.now())
                 self._decide(t_last, None)
                 self._periodic_stats(t_last)

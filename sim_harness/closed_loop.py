@@ -211,8 +211,8 @@ def merge_rsu_stats(parts: list[dict]) -> dict:
 
 
 def rsu_config(run: RunContext) -> dict:
-    """The RSU's configuration for a run: the scenario's zones (Fig. 1) in the ramp level's terms,
-    and the corridor level's inputs per phase -- mainline flow per lane and the suggested ramp
+    """The RSU's configuration for a run: the scenario's zones (Fig. 1) in the ramp level's terms, its
+    vehicle (desired speed, acceleration limits) and Gap_min headway, and the corridor level's inputs per phase -- mainline flow per lane and the suggested ramp
     inflow (veh/s), the same rate ramp_metering uses, for a fair comparison."""
     z = run.scenario.zones
     sched, t0 = [], 0.0
@@ -221,8 +221,13 @@ def rsu_config(run: RunContext) -> dict:
         sched.append({"t0": t0, "t1": t0 + ph.duration_s, "q_main_per_lane": run.q_main_ln(mid) / 3600.0,
                       "q_suggested": max(run.q_suggested(mid), 1.0) / 3600.0})
         t0 += ph.duration_s
+    veh, v_des = run.scenario.vehicle, min(run.scenario.vehicle.desired_speed_mps, run.scenario.network.main_speed_mps)
     control = {
         "dt": run.step_s,
+        # the scenario's vehicle and Gap_min, as the world and the metrics see them
+        "v_desired": v_des, "gap_ref_speed": v_des, "idm": {"v0": v_des},
+        "acc_max": veh.accel_mps2, "acc_min": -veh.decel_mps2, "safety_brake": veh.decel_mps2,
+        "gap_headway": run.scenario.safety.gap_min_headway_s,
         "policy": run.options["policy"],
         "order_checks": run.options.get("order_checks", OptimalControlStrategy.OPTIONS["order_checks"][1]),
         "zones": {
@@ -408,7 +413,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         self.router = Router(listen=[o["router_listen"]] if o["router_listen"] else None, config_file=zcfg).open()
         self.endpoint = self.router.endpoint
         if sys.stderr.isatty():  # for `ecoramp bus tap` and other hosts' agents while the run is live
-            print(f"ecoramp: site router {self.endpoint} (site {self.site})", file=sys.stderr)
+            rt = "" if self.lockstep else f"; realtime epoch {self.epoch:.6f}, speed {o['speed']:g}"
+            print(f"ecoramp: site router {self.endpoint} (site {self.site}{rt})", file=sys.stderr)
         # the harness's own traffic goes on the router's session: no loopback hop to its own router
         # (measured: each lockstep hop to or from the harness ~0.3 ms shorter in pooled placement)
         self.session = self.router.session

@@ -43,7 +43,7 @@ class _Pool:
         self.cv = threading.Condition()
         self.nodes: dict[str, AgentNode] = {}
         self.lock = threading.Lock()
-        self.driver = PoolDriver(s, SITE, "w0", self.nodes, self.lock, realtime=True)
+        self.driver = PoolDriver(s, SITE, "w0", self.nodes, self.lock, clock=self.clock)
         with self.lock:  # as the worker does: the driver thread is already looking at its agents
             for vid in VIDS:
                 self.nodes[vid] = AgentNode(s, SITE, AgentConfig(vid=vid), down, clock_mode="realtime",
@@ -120,3 +120,47 @@ def test_one_agents_failure_does_not_stop_the_worker():
             assert pool.driver.stats()["agent_errors"] == 1
         finally:
             pool.close()
+
+
+def test_an_agent_started_by_hand_in_realtime_follows_the_runs_clock(tmp_path):
+    """README's `ecoramp agent --vid ... --connect ...` with `--clock realtime --epoch E`: on the run's clock, a
+    fresh command is followed (with no epoch it would read ~1.8e9 s and find every command stale); without
+    --epoch it is refused in one line."""
+    import subprocess
+    import sys
+
+    cli = [sys.executable, "-m", "sim_harness.cli", "agent", "--vid", "a", "--site", SITE, "--clock", "realtime"]
+    bad = subprocess.run(cli + ["--connect", "tcp/127.0.0.1:9"], capture_output=True, text=True, timeout=30)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--epoch" in bad.stderr, bad.stderr
+    clock = WallClock(time.time() - 100.0, 1.0)  # a run 100 s in
+    got: list[object] = []
+    cv = threading.Condition()
+
+    def on_action(_key: str, a) -> None:
+        with cv:
+            got.append(a)
+            cv.notify_all()
+
+    with Router() as r:
+        agent = subprocess.Popen(cli + ["--connect", r.endpoint, "--epoch", repr(clock.epoch)],
+                                 stdin=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        from messages.schema import Action
+
+        sub = Subscriber(r.session, keys.action(SITE, "a"), on_action, expect=Action)
+        sense, cmd = Publisher(r.session, keys.sense(SITE, "a")), Publisher(r.session, keys.cmd(SITE, "a"))
+        try:
+            assert sense.wait_matched(20.0) and cmd.wait_matched(20.0)
+            t = clock.now()
+            cmd.put(AccelCommand(vid="a", accel=-1.25, issued_at=t, valid_until=t + 0.3, plan_id=1, seq=0, mode="track"))
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                sense.put(_sense("a", 1, clock.now()))
+                with cv:
+                    if cv.wait_for(lambda: any(a.mode == "commanded" for a in got), 0.05):
+                        break
+            assert any(a.mode == "commanded" and a.accel == -1.25 for a in got), got
+        finally:
+            for x in (sub, sense, cmd):
+                x.close()
+            agent.terminate()
+            agent.wait(timeout=10)

@@ -264,3 +264,28 @@ def test_router_endpoint_probe():
     assert unbindable("tcp/127.0.0.1:99999") == "the port must be a number in [0, 65535]"
     assert unbindable(f"tcp/192.0.2.1:{free_port()}") is not None  # not an address of this host
     assert unbindable(f"udp/127.0.0.1:{free_port()}") is None  # left to Zenoh
+
+
+def test_the_rsu_plans_with_the_scenarios_vehicle_and_gap_min(tmp_path):
+    """A changed scenario's Gap_min headway, desired speed and acceleration limits reach the RSU (the
+    world, the merge gate and the metrics use them); the paper's scenario gives the paper's values."""
+    from sim_harness.closed_loop import rsu_config
+    from rsu import params
+    from rsu.controller import ControlConfig
+
+    def control(sc):
+        ctx = S.RunContext(sc, 1, tmp_path, "r", "optimal_control", 60.0, 0.1, {"policy": "optimal"})
+        return ControlConfig.from_dict(rsu_config(ctx)["control"])
+
+    paper = control(load_scenario("scenario1"))
+    assert (paper.gap_headway, paper.v_desired, paper.acc_max, paper.acc_min) == (
+        params.GAP_HEADWAY, params.V_DESIRED, params.ACC_MAX, params.ACC_MIN)
+    assert paper.idm.v0 == params.IDM_V0 and paper.gap_ref_speed == params.GAP_REF_SPEED
+    assert paper.safety_brake == -params.ACC_MIN
+    base = load_scenario("scenario1")
+    sc = replace(base, safety=replace(base.safety, gap_min_headway_s=1.5),
+                 vehicle=replace(base.vehicle, desired_speed_mps=30.0, accel_mps2=2.0, decel_mps2=3.5))
+    got = control(sc)
+    assert (got.gap_headway, got.v_desired, got.idm.v0, got.gap_ref_speed) == (1.5, 30.0, 30.0, 30.0)
+    assert (got.acc_max, got.acc_min, got.safety_brake) == (2.0, -3.5, 3.5)
+    assert got.search_config().gap_headway == 1.5  # what the search and the tracker check

@@ -330,6 +330,39 @@ def test_a_lockstep_wait_is_for_the_seq_itself_not_for_any_higher_one():
         pub.close()
 
 
+def test_realtime_delays_are_sim_seconds_at_any_speed_factor():
+    """At speed 4 a 0.2 s (sim) downlink delay holds a command 0.05 s of wall time: the delay is drawn in
+    the run's sim time, as every controller reads it, not in wall seconds (0.2 s wall = 0.8 s sim)."""
+    from messages.clock import WallClock
+    from messages.impairment import ImpairmentSpec, link_models
+    from messages.schema import AccelCommand
+    from messages.session import Router, open_session
+    from messages.transport import ImpairedSubscriber, Publisher
+
+    clock = WallClock(time.time() - 10.0, 4.0)
+    _, down = link_models(ImpairmentSpec.from_dict({"downlink": {"latency_s": 0.2}}), 1)
+    with pytest.raises(ValueError, match="WallClock"):
+        ImpairedSubscriber(None, "k", down, expect=AccelCommand, clock="wall")
+    with Router() as r, open_session("client", connect=[r.endpoint]) as s:
+        sub = ImpairedSubscriber(s, "ecoramp/x/v2x/cmd/a", down, expect=AccelCommand, clock="wall", wall=clock)
+        pub = Publisher(s, "ecoramp/x/v2x/cmd/a")
+        try:
+            assert pub.wait_matched()
+            t = clock.now()
+            pub.put(AccelCommand(vid="a", accel=0.0, issued_at=t, valid_until=t + 0.3, plan_id=1, seq=0, mode="track"))
+            assert sub.wait_for({"a": 0}, 5.0)
+            arrived = clock.now()
+            due = sub.inbox.next_due()
+            assert due == pytest.approx(arrived + 0.2, abs=0.02)  # sim s on the run's clock
+            got = []
+            while not got:
+                got = sub.pop_due()
+            assert clock.now() >= due and (clock.now() - arrived) / clock.speed < 0.2  # wall s: well below 0.2
+        finally:
+            sub.close()
+            pub.close()
+
+
 # ---- the tap CLI against a router in another process ------------------------------------------------
 
 ROUTER_CODE = (

@@ -28,7 +28,7 @@ from collections.abc import Callable
 import zenoh
 
 from messages import j2735, keys
-from messages.clock import LockstepClock
+from messages.clock import LockstepClock, WallClock
 from messages.codec import RejectCounter
 from messages.impairment import LinkCounters, LinkModel
 from messages.schema import Ack, AccelCommand, AckBatch, Action, ActionBatch, Sense, SenseBatch, Tick
@@ -44,9 +44,11 @@ log = logging.getLogger(__name__)
 _WAKE = object()  # realtime: a command is held (its due time may be now)
 
 
-def _wait_until(due: float | None) -> float:
-    """Wall s to sleep for a command due at monotonic time `due` (None: none held), at most IDLE_WAIT_S."""
-    return IDLE_WAIT_S if due is None else min(IDLE_WAIT_S, max(0.0, due - time.monotonic()))
+def _wait_until(due: float | None, clock: WallClock | None) -> float:
+    """Wall s to sleep for a command due at sim time `due` on `clock` (None: none held), at most IDLE_WAIT_S."""
+    if due is None or clock is None:
+        return IDLE_WAIT_S
+    return min(IDLE_WAIT_S, max(0.0, (due - clock.now()) / clock.speed))
 
 
 class AgentNode:
@@ -95,7 +97,7 @@ class AgentNode:
             wake = lambda: self._events.put(_WAKE)  # noqa: E731
         self.cmds: ImpairedSubscriber[AccelCommand] = ImpairedSubscriber(
             s, keys.cmd(site, vid), downlink, expect=AccelCommand, clock="sim" if self.lockstep else "wall",
-            rejects=self.rejects, on_push=None if self.lockstep else wake,
+            wall=None if self.lockstep else clock, rejects=self.rejects, on_push=None if self.lockstep else wake,
         )
         self._subs: list = [self.cmds]
         self._pubs = [self._pub_bsm]
@@ -130,7 +132,7 @@ class AgentNode:
             if ev is _WAKE:
                 # realtime: a command that becomes due between two sensing periods is applied at once
                 due = self.next_due()
-                if due is not None and due <= time.monotonic():
+                if due is not None and due <= self.clock.now():
                     self._put_action(self.act_now())
             elif isinstance(ev, Sense):
                 self._handle_sense(ev)
@@ -140,7 +142,7 @@ class AgentNode:
     def _wait(self) -> float:
         """Lockstep: idle until the next event. Realtime: until the next event or the due time of
         the earliest held command (woken by each arrival, so nothing polls)."""
-        return _wait_until(None if self.lockstep else self.next_due())
+        return _wait_until(None if self.lockstep else self.next_due(), self.clock)
 
     def _handle_sense(self, sense: Sense) -> None:
         ack = self.sense_step(sense)
@@ -179,7 +181,7 @@ class AgentNode:
         return None if self._sense is None else self._decide(self._sense.step, None)
 
     def next_due(self) -> float | None:
-        """Monotonic time the earliest held command becomes due (None: none held, or not sensed yet)."""
+        """Sim time the earliest held command becomes due (None: none held, or not sensed yet)."""
         return None if self._sense is None else self.cmds.inbox.next_due()
 
     def _put_action(self, act: Action | None) -> None:
@@ -246,9 +248,10 @@ class PoolDriver:
     """
 
     def __init__(self, session: zenoh.Session, site: str, worker: str, nodes: dict[str, AgentNode],
-                 lock: threading.Lock, realtime: bool = False):
+                 lock: threading.Lock, clock: WallClock | None = None):
         self.worker, self._nodes, self._lock = worker, nodes, lock
-        self.realtime = realtime
+        self.realtime = clock is not None  # realtime: the run's wall-paced sim clock
+        self._clock = clock
         self.rejects = RejectCounter()
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._batch: SenseBatch | None = None
@@ -262,7 +265,7 @@ class PoolDriver:
             self._events.put(msg)
 
         self._subs = [Subscriber(session, keys.senses(site, worker), put, expect=SenseBatch, rejects=self.rejects)]
-        if not realtime:
+        if not self.realtime:
             self._subs.append(Subscriber(session, keys.tick(site, "act"), put, expect=Tick, rejects=self.rejects))
         self._thread = threading.Thread(target=self._run, name=f"pool-{worker}", daemon=True)
         self._thread.start()
@@ -311,11 +314,11 @@ class PoolDriver:
         """Realtime: until the earliest due time of a command held by any agent (woken by arrivals)."""
         with self._lock:
             dues = [d for node in self._nodes.values() if (d := node.next_due()) is not None]
-        return _wait_until(min(dues, default=None))
+        return _wait_until(min(dues, default=None), self._clock)
 
     def _act_due(self) -> None:
         """Realtime: the agents holding a command due by now act at once (one batch per step)."""
-        now = time.monotonic()
+        now = self._clock.now()
         by_step: dict[int, list[Action]] = {}
         for node in self._nodes.values():
             due = node.next_due()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import base64
 import json
+import math
 import os
 import sys
 import threading
@@ -31,7 +32,7 @@ DEFAULTS = {
     "connect": None,
     "seed": 0,
     "clock": "lockstep",
-    "epoch": 0.0,
+    "epoch": None,  # Unix s at sim time 0 (realtime)
     "speed": 1.0,
     "impairment": None,
     "cmd_timeout_s": None,
@@ -56,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--site", help=f"site name in the key expressions (default {keys.DEFAULT_SITE})")
     p.add_argument("--seed", type=int, help="run seed (impairment draws, temporary id)")
     p.add_argument("--clock", choices=["lockstep", "realtime"], help="clock mode (default lockstep)")
+    p.add_argument("--epoch", type=float, help="realtime: the run's epoch, Unix s at sim time 0 (`ecoramp run` prints it)")
+    p.add_argument("--speed", type=float, help="realtime: the run's speed factor, sim s per wall s (default 1)")
     p.add_argument("--cmd-timeout", type=float, dest="cmd_timeout_s", help="s without a fresh command before fallback")
     p.add_argument("--no-fallback", action="store_false", dest="fallback", default=None, help="keep a stale command")
     p.add_argument("--zenoh-config", help="a Zenoh JSON5 config file (overrides the safe defaults)")
@@ -72,7 +75,7 @@ def _cli(args: argparse.Namespace) -> int:
         conf.update(json.loads(args.config_json))
     if args.config_b64:
         conf.update(json.loads(base64.urlsafe_b64decode(args.config_b64.encode())))
-    for k in ("connect", "site", "seed", "clock", "cmd_timeout_s", "fallback", "zenoh_config"):
+    for k in ("connect", "site", "seed", "clock", "epoch", "speed", "cmd_timeout_s", "fallback", "zenoh_config"):
         v = getattr(args, k)
         if v is not None:
             conf[k] = v
@@ -80,6 +83,11 @@ def _cli(args: argparse.Namespace) -> int:
         raise UserError("--connect", "the RSU router endpoint, e.g. tcp/127.0.0.1:PORT")
     if args.pool is None and not args.vid:
         raise UserError("--vid", "the vehicle id this agent drives")
+    if conf["clock"] == "realtime" and not _finite(conf["epoch"]):
+        raise UserError("--epoch", "the run's epoch with --clock realtime (Unix s at sim time 0, as `ecoramp run` prints it)",
+                        conf["epoch"])
+    if not (_finite(conf["speed"]) and conf["speed"] > 0):
+        raise UserError("--speed", "a finite speed factor > 0", conf["speed"])
     if conf["cmd_timeout_s"] is not None:
         check_cmd_validity("--cmd-timeout", conf["cmd_timeout_s"])
     check_seed("--seed", conf["seed"])
@@ -87,6 +95,10 @@ def _cli(args: argparse.Namespace) -> int:
     if args.vid:
         keys.check_id(args.vid, "--vid")
     return run(conf, vids=[args.vid] if args.vid else [], pool=args.pool, lifeline=args.lifeline)
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
@@ -108,7 +120,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     realtime = conf["clock"] == "realtime"
 
     with open_session("client", connect, None, conf["zenoh_config"]) as session:
-        driver = PoolDriver(session, conf["site"], pool, nodes, lock, realtime=realtime) if pooled else None
+        driver = PoolDriver(session, conf["site"], pool, nodes, lock, clock=wall) if pooled else None
 
         def start(vid: str) -> None:
             cfg = AgentConfig(
