@@ -214,6 +214,7 @@ def run_scenario(
     """
     cls = load_strategy(strategy)
     opts = resolve_options(cls, strategy, options or {})
+    cls.check_against(opts, scenario)
     duration = float(duration_s if duration_s is not None else scenario.total_s)
     if not duration > 0:
         raise UserError("--duration", "a positive number of seconds", duration_s)

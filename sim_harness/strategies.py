@@ -74,6 +74,10 @@ class Strategy:
     def check_options(cls, o: dict[str, Any]) -> None:
         """Cross-value checks of resolved options (UserError); runs before the run directory is touched."""
 
+    @classmethod
+    def check_against(cls, o: dict[str, Any], scenario) -> None:
+        """Checks of resolved options against the scenario (UserError); before the run directory is touched."""
+
     def start(self, world, run: RunContext) -> None:
         self.run = run
 
@@ -255,13 +259,19 @@ class RampMetering(Strategy):
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)
+        self.check_against(run.options, run.scenario)  # (run_scenario has; a RunContext built by hand may not have)
         self.fixed = float(run.options.get("rate_veh_h", 0.0))
         m = run.scenario.metering
-        if self.fixed and not m.min_rate_veh_h <= self.fixed <= m.max_rate_veh_h:
-            raise UserError("--opt rate_veh_h", f"a rate in [{m.min_rate_veh_h:g}, {m.max_rate_veh_h:g}] veh/h", self.fixed)
         self.meter = RampMeter(world, self._rate(0.0), m.green_max_s)
         self.meter.next_green = 0.0
         self.rate_log: list[tuple[float, float]] = [(0.0, self.meter.rate)]
+
+    @classmethod
+    def check_against(cls, o: dict[str, Any], scenario) -> None:
+        fixed, m = float(o.get("rate_veh_h", 0.0)), scenario.metering
+        if fixed and not m.min_rate_veh_h <= fixed <= m.max_rate_veh_h:
+            raise UserError("--opt rate_veh_h", f"0 (follow q_suggested) or a rate in [{m.min_rate_veh_h:g}, "
+                            f"{m.max_rate_veh_h:g}] veh/h (the scenario's meter)", fixed)
 
     def _rate(self, t: float) -> float:
         if self.fixed:
@@ -309,6 +319,12 @@ class Alinea(Strategy):
         "target_occupancy_pct": (float, 0.0, "o* in % (0 = scenario's, or the derived critical occupancy)"),
         "interval_s": (float, 0.0, "control period in s (0 = scenario's alinea.interval_s)"),
     }
+
+    @classmethod
+    def check_options(cls, o: dict[str, Any]) -> None:
+        for key in cls.OPTIONS:  # (finite already: convert_option)
+            if o.get(key, 0.0) < 0:
+                raise UserError(f"--opt {key}", "a number > 0, or 0 for the scenario's value", o[key])
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)

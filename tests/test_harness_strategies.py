@@ -175,6 +175,12 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"speed": float("inf")}, "--opt speed", "finite"),
     ("optimal_control", {"cmd_timeout_s": 61.0}, "--opt cmd_timeout_s", "(0, 60]"),
     ("optimal_control_inproc", {"cmd_timeout_s": float("inf")}, "--opt cmd_timeout_s", "(0, 60]"),
+    # baselines: the meter's range is the scenario's (it used to be checked once the run had started)
+    ("ramp_metering", {"rate_veh_h": -5}, "--opt rate_veh_h", "[240, 900] veh/h"),
+    ("ramp_metering", {"rate_veh_h": 5000}, "--opt rate_veh_h", "[240, 900] veh/h"),
+    ("alinea", {"gain_veh_h": -5}, "--opt gain_veh_h", "0 for the scenario's"),
+    ("alinea", {"interval_s": -1}, "--opt interval_s", "0 for the scenario's"),
+    ("alinea", {"target_occupancy_pct": -3}, "--opt target_occupancy_pct", "0 for the scenario's"),
 ])
 def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, strategy, opt, field, words):
     """A typo aimed at an existing run directory must not clear it: every option check runs in
