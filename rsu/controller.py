@@ -548,7 +548,7 @@ class RampController:
         v_main = float(np.mean([o.v for o in main_all])) if main_all else cfg.v_desired
         d = mainline_density([o.s for o in main_all], z.density_window_m)
         if d is None:
-            d = self._q_main / max(v_main, 1.0)
+            d = self._q_main / max(v_main, params.V_FLOW_FLOOR)
         L_main = main_buffer_length(self._q_main, q_sug, len(ramp), d, z.main_buffer_max_m)
         s_end = main_buffer_end(z, lead.s, lead.v, v_main, cfg.v_desired, cfg.a_nominal)
         main = sorted((o for o in free if s_end - L_main <= o.s <= s_end), key=lambda o: -o.s)[: cfg.max_main]
@@ -850,7 +850,10 @@ class RampController:
                 if b < u_safe:
                     u_safe, who = b, lid
             if o.origin == "ramp" and o.lane == -1 and 0.0 <= o.s < cfg.zones.merge_length:
-                # known to be in the acceleration lane: its end is a standing obstacle (G* = margin)
+                # known to be in the acceleration lane: its end is a standing obstacle (G* = margin).
+                # A BSM's lane is the through lane (>= 0, the acceleration lane maps to 0), so on the
+                # wire this never fires: there the world's lane-end hand-over stops the vehicle (README,
+                # "What the plan does not know"). An observation source that knows the lane sets -1.
                 args = (cfg.zones.merge_length - o.s, o.v, 0.0, 0.0, cfg.safety_margin_m, cfg.dt, cfg.safety_brake,
                         gamma, cfg.safety_recovery)
                 b = min(accel_bound(*args), accel_bound_relative(*args))

@@ -26,6 +26,7 @@ __all__ = ["IdmParams", "idm_accel", "idm_equilibrium_gap", "idm_eta", "t_proper
 
 HOLD_GAIN = 0.5  # 1/s   speed feedback gain of the hold law
 ETA_MAX_S = 120.0  # s   ETA prediction limit (beyond: treated as never)
+GAP_FLOOR_M = 0.1  # m   IDM's interaction term (s*/s)^2 at a touching gap: large, not infinite
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ def idm_accel(v: float, gap: float | None, dv: float, p: IdmParams) -> float:
     if gap is None:
         return p.a * free
     s_star = p.s0 + max(0.0, v * p.T + v * dv / (2.0 * math.sqrt(p.a * p.b)))
-    return p.a * (free - (s_star / max(gap, 0.1)) ** 2)
+    return p.a * (free - (s_star / max(gap, GAP_FLOOR_M)) ** 2)
 
 
 def idm_equilibrium_gap(v: float, p: IdmParams) -> float:
@@ -124,5 +125,6 @@ def default_q_suggested(
     capacity: float = params.MERGE_CAPACITY,
     q_min: float = params.Q_SUGGESTED_MIN,
 ) -> float:
-    """q_suggested = max(q_min, capacity - q_main), veh/s (Section IV's rule, floored)."""
+    """q_suggested = max(q_min, capacity - q_main), veh/s: the stand-alone RSU's default (the paper
+    gives q_suggested per scenario, not a rule); a harness run passes its scenario's rate."""
     return max(q_min, capacity - q_main_per_lane)

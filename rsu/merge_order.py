@@ -57,6 +57,7 @@ __all__ = [
 ]
 
 TIE_RTOL = 1e-9  # relative fuel difference treated as a tie
+V_CREEP = 1e-3  # m/s  speed floor of a distance/speed ETA (a stopped vehicle: very late, not infinite)
 
 
 @dataclass(frozen=True)
@@ -297,10 +298,10 @@ def eta_to_merge(s: float, v: float, v_target: float, a_nom: float) -> float:
     """Kinematic ETA to s = 0: accelerate at a_nom up to v_target (or cruise), seconds."""
     d = -s
     if d <= 0:
-        return d / max(v, 1e-3)
+        return d / max(v, V_CREEP)
     v = max(v, 0.0)
     if v >= v_target:
-        return d / max(v, 1e-3)
+        return d / max(v, V_CREEP)
     d_acc = (v_target * v_target - v * v) / (2.0 * a_nom)
     if d_acc >= d:
         return (-v + math.sqrt(v * v + 2.0 * a_nom * d)) / a_nom
@@ -367,8 +368,9 @@ def _forward_batch(
     pred: Veh | None,
     cfg: SearchConfig,
     record: np.ndarray | None = None,
-) -> np.ndarray:
-    """Clipped closed-loop prediction of every order at once; returns fuel (mL) per order.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Clipped closed-loop prediction of every order at once; returns fuel (mL) per order and the
+    sum of the vehicles' final positions (m) per order (progress_penalty's input).
     `record` (K'+1, n, O), K' <= steps, if given, receives the positions of the first K' steps,
     and the pass stops there (the fuel returned is then that of K' steps).
 
@@ -454,7 +456,7 @@ def _forward_batch(
 
 def _exact_q_terminal(
     pats: list[str], z0: np.ndarray, r: np.ndarray, v_pred: float, n: int, lead: bool, cfg: SearchConfig
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """terminal='q': per-order time-varying recursion (eq. 5-7 with S_N = Q), exact but slow."""
     mdl = reduced_model(n, cfg.dt, lead)
     w = mdl.w_unit * v_pred
@@ -528,7 +530,7 @@ def search(
         fuel, dist = _exact_q_terminal(pats, z0, r, v_pred, n, lead, cfg)
     else:
         if gains is None:  # fcfs with the DARE terminal: one pattern
-            gains = _gather_one(pats[0], lead, n, cfg, cache)
+            gains = _gather_one(pats[0], lead, cfg, cache)
         fuel, s_end = _forward_batch(gains, idx, arr, r, pred, cfg)
         dist = s_end - float(np.sum(arr["s"]))
     score = fuel + progress_penalty(dist, n, cfg) if cfg.progress_weight > 0 else fuel
@@ -554,7 +556,7 @@ def search(
     )
 
 
-def _gather_one(pattern: str, lead: bool, n: int, cfg: SearchConfig, cache: PatternCache | None) -> _SizeGains:
+def _gather_one(pattern: str, lead: bool, cfg: SearchConfig, cache: PatternCache | None) -> _SizeGains:
     M, N = pattern.count("m"), pattern.count("r")
     if cache is not None:
         return cache.get(M, N, lead, cfg)[0].subset([pattern])
@@ -623,7 +625,7 @@ def predict_order(
     w = mdl.w_unit * v_pred
     vidx = np.arange(mdl.n_gaps, mdl.m)
     if cfg.terminal == "dare":
-        g = _gather_one(pattern, lead, n, cfg, cache)
+        g = _gather_one(pattern, lead, cfg, cache)
         ff = g.Fr[0] @ r[0] + g.Fw[0] * v_pred
         X, U = simulate(mdl.A, mdl.B, g.K[0], np.broadcast_to(ff, (cfg.steps, n)), z0[0], w, cfg.acc_min, cfg.acc_max, vidx, cfg.dt)
     else:

@@ -12,7 +12,7 @@ V_DESIRED = 32.99  # m/s   desired mainline/merging speed, 73.8 mph
 V_RAMP_ENTRY = 14.98  # m/s ramp vehicles' speed entering the control zone, 33.5 mph
 ACC_MAX = 2.499  # m/s^2   Acc_max = 8.2 ft/s^2
 ACC_MIN = -2.987  # m/s^2  Acc_min = -9.8 ft/s^2
-GAP_HEADWAY = 2.0  # s     Gap_min = 2 s x v_i0 (v_i0: the follower's speed when its group forms)
+GAP_HEADWAY = 2.0  # s     Gap_min = 2 s x v_i0 (v_i0: the follower's speed when its control began -- group formation, or the inflow hold of a held ramp leader)
 MERGE_CAPACITY = 1800.0 / 3600.0  # veh/s/lane  merging-area capacity, 1800 pcu/h/ln
 
 # --- Fuel model, eq. 8: f = b0 + b1 v + b2 v^2 + b3 v^3 + a (c0 + c1 v + c2 v^2) ------------
@@ -71,14 +71,18 @@ GAP_REF_SPEED = V_DESIRED  # m/s  ... with Gap_min's speed floored at this (clos
 #                                slot it needs at the merge speed, where SUMO's lane changer wants
 #                                ~1.75 s x v + 2.5 m front and back (vType tau) to execute the merge
 
-# Zones along the 1-D path coordinate s (0 = merge point, negative upstream), for a ramp of
-# ~400 m: the first ~100 m of the ramp are left to the entry, then a 100 m buffer zone and a
+# Zones along the 1-D path coordinate s (0 = merge point, negative upstream): the defaults of an
+# RSU started on its own (no --config). A harness run passes its scenario's zones instead (built-in
+# scenarios: ramp buffer [-400, -250], control zone [-250, 0]; sim_harness.closed_loop.rsu_config).
+# For a ramp of ~400 m: the first ~100 m are left to the entry, then a 100 m buffer zone and a
 # 200 m control zone, which is what a ramp vehicle needs to reach the mainline speed at the
 # paper's Acc_max from its 15 m/s entry speed ((33^2 - 15^2) / (2 x 2.5) = 173 m).
 RAMP_TRIGGER_S = -200.0  # m  downstream boundary of the ramp buffer (decision trigger)
 RAMP_BUFFER_LEN = 100.0  # m  ramp buffer [-300, -200]
 MERGE_LENGTH = 300.0  # m     merging area [0, 300]: an acceleration lane of the order of
 #                                AASHTO's lengths for a 70 mph freeway (design value)
+V_FLOW_FLOOR = 1.0  # m/s  speed floor of the flow/speed ratios (density q/v, buffer length v x ETA):
+#                           a stopped mainline would make them blow up
 A_NOMINAL = 1.0  # m/s^2     nominal acceleration of a ramp vehicle, used only to place the
 #                              mainline buffer at the ramp trigger's ETA-equivalent point
 Q_SUGGESTED_MIN = 240.0 / 3600.0  # veh/s  floor of the default q_suggested rule: a common

@@ -45,7 +45,7 @@ from rsu import _kernels as kernels
 from rsu.belief import VehicleTable
 from rsu.controller import ControlConfig, Decision, GroupFormed, LeaderChanged, RampController, VehicleDropped
 
-CMD_VALIDITY_S = 0.3  # s; a command outlives two missed control periods, then the agent falls back
+CMD_VALIDITY_S = 0.3  # s; at 0.1 s periods a command (valid through its age 0.3 s) outlives three missed periods, then the agent falls back
 RELEASE_REPEAT_S = 2.0  # s; `release` is repeated each period this long: one lost would leave the agent
 #                         in fallback (or on its stale command) until it leaves the network
 BSM_EXPIRY_S = 3.0  # s; a vehicle silent this long leaves the table (the controller then drops it)

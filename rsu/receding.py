@@ -48,6 +48,11 @@ from .lqt import finite_horizon, steady_feedforward, steady_state
 from .merge_order import SearchConfig, gap_reference, pattern_weights
 from .string_model import full_model, reduced_model
 
+LEAD_RANGE_HYSTERESIS = 1.2  # -  a predecessor in the cost leaves it only beyond 1.2 x the entry range
+PENALTY_GROWTH = 10.0  # -      a pair's constraint penalty weight grows x10 per window that still violates
+PENALTY_PAD_S = 0.5  # s        penalise this long around a violation: no whack-a-mole between steps
+R_GROWTH = 4.0  # -             input weight growth at steps whose command the clip still cuts
+
 __all__ = [
     "Member",
     "Pred",
@@ -146,11 +151,11 @@ class Unsatisfiable:
 
 def lead_in_range(gap_m: float, v0_front: float, cfg: TrackerConfig, on: bool = False) -> bool:
     """Whether the predecessor enters the LQ cost: its bumper-to-bumper gap to the group's front is
-    below Gap_ref(v0_front) + lead_range_s x v_desired (x 1.2 while it is in: hysteresis). The
+    below Gap_ref(v0_front) + lead_range_s x v_desired (x LEAD_RANGE_HYSTERESIS while it is in). The
     merge-order search applies the same rule, so that the plan it scores is the one the tracker drives."""
     sc = cfg.search
     rng = gap_reference(v0_front, sc) + cfg.lead_range_s * sc.v_desired
-    return gap_m < (1.2 * rng if on else rng)
+    return gap_m < (LEAD_RANGE_HYSTERESIS * rng if on else rng)
 
 
 def _pairs(members: list[Member], pred: Pred | None) -> list[tuple[int, int, str]]:
@@ -496,7 +501,7 @@ class GroupTracker:
         band: dict[tuple[str, str], np.ndarray] = {}  # weight already on each step, per pair
         index = {m.vid: i for i, m in enumerate(self.members)}
         rho: dict[tuple[str, str], float] = {}  # penalty weight per pair, escalated x10
-        pad = max(1, int(round(0.5 / sc.dt)))  # penalise 0.5 s around a violation: no whack-a-mole
+        pad = max(1, int(round(PENALTY_PAD_S / sc.dt)))
         pending = [vv for vv in viol0 if vv.k < W]  # beyond the window: a larger one is needed
         pred_s = self._pred_positions(pred, steps)
         plan = None
@@ -509,7 +514,7 @@ class GroupTracker:
                 by_pair.setdefault((vv.leader, vv.follower), []).append(vv)
             for (lead_vid, foll_vid), vs in by_pair.items():
                 w_old = rho.get((lead_vid, foll_vid), 0.0)
-                w_new = cfg.penalty_weight if w_old == 0.0 else 10.0 * w_old
+                w_new = cfg.penalty_weight if w_old == 0.0 else PENALTY_GROWTH * w_old
                 rho[(lead_vid, foll_vid)] = w_new
                 c = np.zeros(2 * n)
                 c[index[foll_vid]] = -1.0
@@ -540,7 +545,7 @@ class GroupTracker:
             X2 = np.concatenate([S2[:W], V2[:W]], axis=1)
             unc = plan.ff - np.matmul(plan.K, X2[:, :, None])[:, :, 0]
             ks, iv = np.nonzero(np.abs(unc - U2[:W]) > 1e-9)
-            Rs[ks, iv, iv] *= 4.0
+            Rs[ks, iv, iv] *= R_GROWTH
             pending = [vv for vv in v2 if vv.k < W]
             if not pending:
                 break

@@ -79,7 +79,7 @@ def main_buffer_end(zones: Zones, leader_s: float, leader_v: float, v_main: floa
     if zones.main_buffer_end_s is not None:
         return zones.main_buffer_end_s
     eta = eta_to_merge(leader_s, leader_v, v_des, a_nom)
-    return -max(v_main, 1.0) * max(eta, 0.0)
+    return -max(v_main, params.V_FLOW_FLOOR) * max(eta, 0.0)
 
 
 def ramp_leader(

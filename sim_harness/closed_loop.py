@@ -58,7 +58,7 @@ from vehicle_agent.node import TIME_EPS as CMD_TIME_EPS
 from .interrupts import signals_held
 from .network import E_MAIN_ACC, through_lane
 from .spawner import PLACEMENTS, AgentSpawner
-from .strategies import RunContext, Strategy
+from .strategies import Q_SUGGESTED_FLOOR_VEH_H, RunContext, Strategy
 
 GUARD_S = 1.0  # s, reaction margin of the on-board collision avoidance and the lane-end hand-over
 MERGE_HEADWAY_S = 0.5  # s, least time headway the merge gate accepts, to its new leader and follower
@@ -219,7 +219,7 @@ def rsu_config(run: RunContext) -> dict:
     for ph in run.scenario.phases:
         mid = t0 + 0.5 * ph.duration_s
         sched.append({"t0": t0, "t1": t0 + ph.duration_s, "q_main_per_lane": run.q_main_ln(mid) / 3600.0,
-                      "q_suggested": max(run.q_suggested(mid), 1.0) / 3600.0})
+                      "q_suggested": max(run.q_suggested(mid), Q_SUGGESTED_FLOOR_VEH_H) / 3600.0})
         t0 += ph.duration_s
     veh, v_des = run.scenario.vehicle, min(run.scenario.vehicle.desired_speed_mps, run.scenario.network.main_speed_mps)
     control = {

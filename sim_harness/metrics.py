@@ -50,8 +50,7 @@ def _fuel_rate_fn():
     """Eq. (8) fuel-rate function of the ramp level (rsu.fuel), f(v, a) in mL/s."""
     from rsu import fuel  # noqa: PLC0415
 
-    fn = getattr(fuel, "fuel_rate_ml_s", None) or getattr(fuel, "fuel_rate")
-    return fn
+    return fuel.fuel_rate
 
 
 VEHICLE_COLUMNS = ("vid", "origin", "scheduled_depart_s", "depart_s", "arrival_s", "completed", "distance_m", "time_s",

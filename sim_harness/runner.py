@@ -324,7 +324,7 @@ def run_scenario(
             "strategy": strategy,
             "seed": int(seed),
             "duration_s": duration,
-            "simulated_s": metrics.t,
+            "simulated_s": round(metrics.t, 6),  # (a sum of steps: 7.300000000000001)
             "step_s": float(step_s),
             "steps": metrics.steps,
             "wall_s": wall,

@@ -26,6 +26,7 @@ from .network import E_RAMP
 from .scenario import Scenario, VehicleParams
 
 METER_YELLOW_S = 1.0  # s: yellow after each green (a car too close to stop may pass)
+Q_SUGGESTED_FLOOR_VEH_H = 1.0  # veh/h: q_suggested 0 (mainline at capacity) would close the ramp for good
 
 STRATEGIES: dict[str, str] = {
     "no_control": "sim_harness.strategies:NoControl",
@@ -276,7 +277,7 @@ class RampMetering(Strategy):
     def _rate(self, t: float) -> float:
         if self.fixed:
             return self.fixed
-        return max(self.run.q_suggested(t), 1.0)
+        return max(self.run.q_suggested(t), Q_SUGGESTED_FLOOR_VEH_H)
 
     def before_step(self, world) -> None:
         r = self._rate(world.t)
