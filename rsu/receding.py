@@ -361,8 +361,7 @@ class GroupTracker:
         self, t: float, s: np.ndarray, v: np.ndarray, pred: Pred | None
     ) -> tuple[np.ndarray, list[object]]:
         """Accelerations (merge order) for the current state; events raised on the way."""
-        cfg, sc = self.cfg, self.cfg.search
-        n = len(self.members)
+        sc = self.cfg.search
         events: list[object] = []
         x = np.concatenate([s, v])
         lead = self._lead_decision(s, pred)

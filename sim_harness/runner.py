@@ -14,7 +14,6 @@ Run directory (all written by `run_scenario`):
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import signal

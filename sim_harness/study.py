@@ -87,8 +87,6 @@ LINK_KEYS = ("latency_ms", "jitter_ms", "jitter_dist", "loss", "loss_rate", "bur
 CONTROL_KEYS = ("cmd_timeout_s", "fallback", "policy")
 LINK_OPTIONS = tuple(f"{ln}_{k}" for ln in LINKS for k in LINK_KEYS)  # the strategy's per-link option keys
 SWEEP_KEYS = (*LINK_KEYS, *LINK_OPTIONS, *CONTROL_KEYS)
-JITTER_DISTS = ("normal", "uniform", "exponential")
-LOSS_MODELS = ("none", "bernoulli", "gilbert_elliott")
 POLICIES = ("optimal", "fcfs")
 LINK_DEFAULTS = {"latency_ms": 0.0, "jitter_ms": 0.0, "jitter_dist": "normal", "loss": "none",
                  "loss_rate": 0.0, "burst_len": 1.0}

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 
-from rsu import params
 from rsu.controller import ControlConfig, Decision, GroupFormed, RampController, VehicleObs
 from rsu.errors import ParameterError
 from rsu.merge_order import (

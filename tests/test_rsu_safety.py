@@ -16,7 +16,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from rsu.controller import (
-    Command,
     ControlConfig,
     Decision,
     GroupFormed,
