@@ -26,7 +26,10 @@ demo: setup
 	$(BIN)/ecoramp run --scenario scenario1 --strategy no_control --duration $(DEMO_S) --out $(DEMO)/no_control
 	$(BIN)/ecoramp report $(DEMO)/optimal_control $(DEMO)/no_control --out $(DEMO)/report.md
 
+LINTED := rsu messages vehicle_agent sim_harness benchmarks tests
+
 test: setup
+	$(BIN)/python -m pyflakes $(LINTED)
 	$(BIN)/python -m pytest -m "not slow" -n 2 -q
 
 test-all: setup
