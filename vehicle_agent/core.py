@@ -18,8 +18,8 @@ from dataclasses import dataclass, replace
 
 from messages.clock import CLOCK_SKEW_TOL_S
 from messages.impairment import DEADLINE_TOL_S
-# one IDM (eq. 10) and one set of the paper's limits for both levels: the ramp level predicts with the
-# model the fallback drives (these two modules are pure; the agent needs no other part of rsu)
+# one implementation of IDM (eq. 10) and of the paper's limits for both levels (the fallback uses its
+# own headway, below); both modules are pure, and the agent needs no other part of rsu
 from rsu.inflow import IdmParams, idm_accel
 from rsu.params import ACC_MAX, ACC_MIN
 
