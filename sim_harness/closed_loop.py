@@ -778,6 +778,7 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         return {
             "run": {"clock": self.run.options["clock"], "placement": self.run.options["placement"],
                     "agents_spawned": self.spawner.spawned, "router": self.endpoint,
+                    "speed": None if self.lockstep else self.run.options["speed"],
                     "phase_wall_s": {**{ph: round(self.phase_wall[ph], 3) for ph in keys.PHASES},
                                      "rsu": rsu.get("decide_wall_s")} if self.lockstep else None},
             "v2x": {

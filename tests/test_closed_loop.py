@@ -45,7 +45,7 @@ def ideal(tmp_path_factory) -> tuple[Path, dict]:
 def test_every_vehicle_is_driven_by_its_own_agent(ideal):
     out, s = ideal
     traj = pq.read_table(out / "trajectories.parquet").to_pandas()
-    assert s["run"]["clock"] == "lockstep" and s["run"]["placement"] == "process"
+    assert s["run"]["clock"] == "lockstep" and s["run"]["placement"] == "process" and s["run"]["speed"] is None
     # one agent per vehicle SUMO ever had in the network
     assert s["run"]["agents_spawned"] == traj["vid"].nunique() > 20
     # SUMO inserts a vehicle (its first row); from then on its agent drives it (never left to SUMO)
@@ -217,7 +217,7 @@ def test_realtime_clock_runs_the_loop_on_the_agents_own_timers(tmp_path):
     """Realtime (SUMO paced at 2x the wall clock, pool workers, agents and RSU on their own timers):
     commands arrive, are applied while fresh, and nothing is lost on the ideal link."""
     s = run(tmp_path, 40.0, "clock=realtime", "placement=pooled", "speed=2")
-    assert s["run"]["clock"] == "realtime"
+    assert s["run"]["clock"] == "realtime" and s["run"]["speed"] == 2.0
     v, c, r = s["v2x"], s["control"], s["robustness"]
     # ideal link: everything received is delivered; only what is in flight at shutdown may be missing
     assert v["bsm_received"] == v["bsm_delivered"] >= 0.99 * v["bsm_sent"] > 1000
