@@ -162,14 +162,17 @@ def check_control_options(o: dict) -> None:
     for key in (f"{ln}_{q}_ms" for ln in ("uplink", "downlink") for q in ("latency", "jitter")):
         if not 0.0 <= o[key] <= DELAY_MAX * 1000.0:  # in ms here; messages.impairment checks in s
             raise UserError(f"--opt {key}", f"a number in [0, {DELAY_MAX * 1000.0:g}] ms", o[key])
+    for ln in ("uplink", "downlink"):  # (here, in ms: messages.impairment would say it in s)
+        if o[f"{ln}_jitter_dist"] == "uniform" and o[f"{ln}_jitter_ms"] > o[f"{ln}_latency_ms"]:
+            raise UserError(f"--opt {ln}_jitter_ms", f"<= {ln}_latency_ms ({o[f'{ln}_latency_ms']:g}) for uniform "
+                            "jitter (delay = latency +- jitter)", o[f"{ln}_jitter_ms"])
     try:
         impairment_from_options(o)
     except UserError as exc:  # "--opt.uplink.loss_rate" (messages.impairment) -> "--opt uplink_loss_rate"
         m = re.fullmatch(r"--opt\.(uplink|downlink)\.(\w+)", exc.field)
         if m is None:
             raise
-        name = {"latency_s": "latency_ms", "jitter_s": "jitter_ms"}.get(m.group(2), m.group(2))  # (uniform jitter)
-        raise UserError(f"--opt {m.group(1)}_{name}", exc.expected, exc.got) from None
+        raise UserError(f"--opt {m.group(1)}_{m.group(2)}", exc.expected, exc.got) from None
 
 
 # merge_rsu_stats: state and distributions (whole, with their own n) are the newest RSU's; the

@@ -110,6 +110,8 @@ def convert_option(key: str, kind: type, raw: Any, typed: bool = False) -> Any:
         raise UserError(f"--opt {key}", _TOML_KINDS.get(kind, f"a {kind.__name__}"), raw)
     if kind is str and isinstance(raw, (bool, int, float)):  # --opt pool_cmd=false was read as a TOML literal
         return str(raw).lower() if isinstance(raw, bool) else str(raw)
+    if kind is bool and type(raw) is int and raw in (0, 1):  # --opt fallback=1 was read as the integer 1
+        return raw == 1
     if isinstance(raw, str):
         try:
             if kind is bool:

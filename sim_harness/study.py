@@ -686,6 +686,10 @@ def _outcome(child: _Child, run_dir: Path, timeout_s: float = 0.0) -> tuple[str,
     return "failed", err
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resume: bool,
             progress: str = "bar") -> tuple[dict[str, tuple[str, str]], bool]:
     """Run what is not finished, `workers` at a time. Returns ({key: (status, error)}, interrupted).
@@ -711,10 +715,7 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
     running: list[_Child] = []
     interrupted = False
 
-    def _on_term(signum, frame):
-        raise KeyboardInterrupt
-
-    old_term = signal.signal(signal.SIGTERM, _on_term)  # SIGTERM stops the study like Ctrl-C
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops the study like Ctrl-C
     queue = list(todo)
     try:
         while queue or running:
@@ -1579,8 +1580,19 @@ def main(args: argparse.Namespace) -> int:
     _write_plan(study, runs, out)
     progress = "off" if args.no_progress else "bar" if sys.stderr.isatty() else "lines"
     t0 = time.monotonic()
-    status, interrupted = execute(study, runs, out, workers=workers, resume=args.resume, progress=progress)
-    text = write_outputs(study, runs, status, out, wall_s=time.monotonic() - t0, interrupted=interrupted)
+    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops the study like Ctrl-C
+    try:
+        status, interrupted = execute(study, runs, out, workers=workers, resume=args.resume, progress=progress)
+        text = None
+        while text is None:  # tables, plots and report are one set: a Ctrl-C waits until they are written
+            try:
+                with signals_held():
+                    text = write_outputs(study, runs, status, out, wall_s=time.monotonic() - t0,
+                                         interrupted=interrupted)
+            except KeyboardInterrupt:
+                interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
     n_ok = sum(st == "ok" for st, _ in status.values())
     n_fail = sum(st == "failed" for st, _ in status.values())
     crit_lines = [ln for ln in text.splitlines() if ln.startswith("- **Critical")]
@@ -1588,7 +1600,10 @@ def main(args: argparse.Namespace) -> int:
     for ln in crit_lines:
         print(ln.replace("**", ""))
     if interrupted:
-        print(f"ecoramp: study interrupted; finished runs are kept: rerun with --resume --out {out}", file=sys.stderr)
+        if n_ok == len(runs):
+            print("ecoramp: study interrupted once its runs had finished; its outputs are complete", file=sys.stderr)
+        else:
+            print(f"ecoramp: study interrupted; finished runs are kept: rerun with --resume --out {out}", file=sys.stderr)
         return 130
     return 1 if n_fail else 0
 

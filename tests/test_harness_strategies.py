@@ -170,6 +170,12 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("optimal_control", {"uplink_latency_ms": -100}, "--opt uplink_latency_ms", "[0, 60000] ms"),
     ("optimal_control_inproc", {"downlink_jitter_ms": 1e9}, "--opt downlink_jitter_ms", "[0, 60000] ms"),
     ("optimal_control_inproc", {"uplink_loss_rate": 2}, "--opt uplink_loss_rate", "[0, 1)"),
+    # said in ms, as given (messages.impairment said "<= latency_s (0.02) ..., got 0.05")
+    ("optimal_control_inproc", {"uplink_jitter_dist": "uniform", "uplink_jitter_ms": 50, "uplink_latency_ms": 20},
+     "--opt uplink_jitter_ms", "<= uplink_latency_ms (20) for uniform jitter (delay = latency +- jitter) 50"),
+    ("optimal_control", {"downlink_jitter_dist": "uniform", "downlink_jitter_ms": 30}, "--opt downlink_jitter_ms",
+     "<= downlink_latency_ms (0)"),
+    ("optimal_control_inproc", {"fallback": 2}, "--opt fallback", "a boolean"),
     ("optimal_control_inproc", {"cmd_timeout_s": 0}, "--opt cmd_timeout_s", "(0, 60]"),
     # TOML literals (--opt speed=inf is read as one): they passed the > 0 test, then the run failed
     ("optimal_control", {"speed": float("inf")}, "--opt speed", "finite"),
@@ -295,3 +301,15 @@ def test_the_rsu_plans_with_the_scenarios_vehicle_and_gap_min(tmp_path):
     assert (got.gap_headway, got.v_desired, got.idm.v0, got.gap_ref_speed) == (1.5, 30.0, 30.0, 30.0)
     assert (got.acc_max, got.acc_min, got.safety_brake) == (2.0, -3.5, 3.5)
     assert got.search_config().gap_headway == 1.5  # what the search and the tracker check
+
+
+@pytest.mark.parametrize(("word", "value"), [(w, yes) for pair in S._BOOL_WORDS for w, yes in zip(pair, (True, False))]
+                         + [("TRUE", True), ("Off", False)])
+def test_every_boolean_word_the_message_offers_is_taken(word, value):
+    """`--opt fallback=WORD` for each word the error message lists: through parse_opts (a TOML reading
+    first: 1 and 0 came back as integers and were refused, against the message's "1/0")."""
+    from sim_harness.run_cmd import parse_opts
+
+    cls = S.load_strategy("optimal_control_inproc")
+    got = S.resolve_options(cls, "optimal_control_inproc", parse_opts([f"fallback={word}"]))
+    assert got["fallback"] is value

@@ -262,3 +262,37 @@ def test_a_scenario_sumo_refuses_fails_the_study_before_any_run(tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"ecoramp: error: {sc}: vehicle.emission_class: expected "), err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_while_the_outputs_are_written_waits_for_the_whole_set(tmp_path, capsys, monkeypatch, sig):
+    """Ctrl-C (or SIGTERM) once every run has finished, while tables, plots and report are written: the
+    set is completed, then the study exits 130 saying so. It used to stop half-way (results written,
+    no report.md; SIGTERM killed it silently). The runs are stood in for: every one 'ok', no outputs
+    of its own (write_outputs then reports them as missing, which is not what is checked here)."""
+    import os
+    import signal
+
+    from sim_harness import study as st
+
+    p = tmp_path / "s.toml"
+    p.write_text(BASE)
+    out = tmp_path / "o"
+    monkeypatch.setattr(st, "execute", lambda study, runs, out, **kw: ({r.key: ("ok", "") for r in runs}, False))
+    real_tables, calls = st.write_table, []
+
+    def write_table(rows, base, schema):  # the first table written, the signal arrives
+        if not calls:
+            os.kill(os.getpid(), getattr(signal, sig))
+        calls.append(base.name)
+        return real_tables(rows, base, schema)
+
+    monkeypatch.setattr(st, "write_table", write_table)
+    monkeypatch.setattr(st, "make_plots", lambda *a: [])  # (matplotlib: slow, and not what is tested)
+    before = signal.getsignal(signal.SIGTERM)
+    assert cli.main(["study", str(p), "--out", str(out), "--no-progress"]) == 130
+    assert calls[:2] == ["results", "aggregate"]
+    assert (out / "report.md").is_file() and (out / "results.csv").is_file()
+    err = capsys.readouterr().err
+    assert "interrupted once its runs had finished; its outputs are complete" in err
+    assert signal.getsignal(signal.SIGTERM) == before  # the study's SIGTERM handler is gone again
