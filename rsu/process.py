@@ -636,6 +636,9 @@ def _cli(args: argparse.Namespace) -> int:
     stop_on_signals(stop, args.lifeline)
     if args.lifeline:
         threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+    if conf.get("clock") == "realtime" and not args.lifeline:  # started by hand: agents must share its clock
+        print(f"ecoramp rsu: realtime epoch {conf['epoch']:.6f}, speed {conf.get('speed', 1.0):g} "
+              "(give agents --epoch and --speed)", file=sys.stderr, flush=True)
     with open_session(mode, args.connect, args.listen, args.zenoh_config) as session:
         node = RsuNode(session, conf, out)
         try:

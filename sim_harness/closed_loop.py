@@ -215,8 +215,9 @@ def merge_rsu_stats(parts: list[dict]) -> dict:
 
 def rsu_config(run: RunContext) -> dict:
     """The RSU's configuration for a run: the scenario's zones (Fig. 1) in the ramp level's terms, its
-    vehicle (desired speed, acceleration limits) and Gap_min headway, and the corridor level's inputs per phase -- mainline flow per lane and the suggested ramp
-    inflow (veh/s), the same rate ramp_metering uses, for a fair comparison."""
+    vehicle (desired speed, acceleration limits) and Gap_min headway, and the corridor level's inputs
+    per phase -- mainline flow per lane and the suggested ramp inflow (veh/s), the same rate
+    ramp_metering uses, for a fair comparison."""
     z = run.scenario.zones
     sched, t0 = [], 0.0
     for ph in run.scenario.phases:

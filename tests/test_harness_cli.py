@@ -268,3 +268,21 @@ def test_output_into_a_closed_pipe_is_a_quiet_exit_141(unbuffered):
     finally:
         os.close(w)
     assert (p.returncode, p.stderr) == (141, "")
+
+
+def test_an_rsu_started_by_hand_in_realtime_says_its_epoch(tmp_path):
+    """`ecoramp rsu --clock realtime` by hand: agents started by hand need its epoch and speed
+    (`ecoramp agent --epoch E --speed K`), so it prints them, once, on stderr; SIGINT ends it."""
+    t0 = time.time()
+    proc = subprocess.Popen([sys.executable, "-m", "sim_harness.cli", "rsu", "--clock", "realtime", "--listen",
+                             "tcp/127.0.0.1:0", "--out", str(tmp_path)], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        rest = proc.communicate(timeout=30)[1]
+    words = line.split()
+    assert words[:3] == ["ecoramp", "rsu:", "realtime"] and words[3] == "epoch", line
+    assert t0 - 1.0 <= float(words[4].rstrip(",")) <= time.time() and words[6] == "1", line
+    assert "Traceback" not in rest and proc.returncode in (0, 130), rest
