@@ -717,6 +717,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
         pw["act"] += t3 - t2
 
     def _realtime(self, world, k: int, t: float, states: dict, driven: list[str]) -> None:
+        if not self.inbox.rsu_alive:  # (its liveliness token: the agents fall back on their own)
+            self.counters["rsu_down_steps"] += 1
         self._sense(world, k, t, states, driven)
         self._sense_wall[k] = time.monotonic()
         self._sense_wall.pop(k - SENSE_WALL_KEEP, None)

@@ -262,6 +262,20 @@ def test_realtime_hung_agent_is_declared_dead_and_its_vehicle_goes_back_to_sumo(
     assert s["safety"]["collisions"] == 0 and s["run"]["partial"] is False
 
 
+def test_realtime_rsu_kill_shows_in_rsu_down_steps(tmp_path):
+    """Realtime, RSU SIGKILLed at 15 s of 30 (speed 2): the steps without it are counted, as in lockstep
+    (they were 0 in realtime, and `ecoramp report` then took the run for a clean one); agents fall back."""
+    from sim_harness.report import _rsu_down
+
+    s = run(tmp_path, 30.0, "clock=realtime", "placement=pooled", "speed=2", "kill_rsu_at=15")
+    r = s["robustness"]
+    assert 100 <= r["rsu_down_steps"] <= 150 and r["rsu_restarts"] == 0, r  # 150: 15 s at 0.1 s steps
+    assert _rsu_down(s)
+    traj = pq.read_table(tmp_path / "trajectories.parquet").to_pandas()
+    late = traj[traj["t"] > 17.0]
+    assert "commanded" not in set(late["mode"]) and s["safety"]["collisions"] == 0
+
+
 def test_lockstep_hung_agent_is_declared_dead_before_its_lease_ends(tmp_path):
     """SIGSTOP of an agent (lockstep): the step waits LOCKSTEP_SILENT_S for it, under Zenoh's 10 s lease,
     so it is found silent and killed (agents_timeout), not counted lost when its token lapses (which
