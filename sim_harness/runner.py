@@ -221,8 +221,8 @@ def run_scenario(
         raise UserError("--step", STEP_RULE, step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
+    preflight(scenario, sumo_extra)  # (a refused scenario leaves no directory behind)
     writable_dir(out_dir)  # before anything of a previous run is removed
-    preflight(scenario, sumo_extra)
     try:
         for name in OUTPUT_FILES:
             (out_dir / name).unlink(missing_ok=True)

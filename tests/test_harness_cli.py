@@ -182,6 +182,11 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
         assert needle in err[0] and "SUMO: " in err[0], err
         after = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
         assert after == before, field
+        new = tmp_path / f"new{i}"  # nor is a new run directory made for it
+        assert main(["run", "--scenario", str(sc), "--strategy", "no_control", "--duration", "1", "--out", str(new),
+                     "--no-record", "--no-progress"]) == 2
+        capsys.readouterr()
+        assert not new.exists(), field
     # known options pass, a relative path in them taken from the caller's directory, as by the run
     sc = tmp_path / "ok.toml"
     sc.write_text(base + '\n[sumo]\nextra_args = ["--fcd-output", "fcd.xml", "--collision.stoptime", "0"]\n')
