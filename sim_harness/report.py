@@ -205,13 +205,15 @@ def collect(paths: list[str | Path]) -> Collected:
            "rsu_down": "the RSU was down for part of the run (see summary.json robustness)",
            "order_checks": "merge orders checked for Gap_min (--opt order_checks; the paper's choice is by fuel alone)",
            "duplicate": "same scenario, strategy, seed and duration as another run", "unreadable": "unreadable summary.json",
-           "unfinished": "no summary.json (stopped while it started)"}
+           "unfinished": "no summary.json (stopped while it started, or its harness was killed)"}
     for k, ds in skipped.items():
         if ds:
             ex = ", ".join(str(x) for x in ds[:3]) + (f", ... ({len(ds)} in all)" if len(ds) > 3 else "")
             col.notes.append(f"skipped {len(ds)} run(s): {why[k]}: {ex}")
     if not col.runs:
-        raise UserError("RUN_DIR", "at least one finished run without impairment", ", ".join(str(p) for p in paths))
+        left = "; ".join(f"{len(ds)} skipped: {why[k]}" for k, ds in skipped.items() if ds)
+        raise UserError("RUN_DIR", "at least one finished run the tables can use (ideal link, no drill, whole)",
+                        ", ".join(str(p) for p in paths) + (f" ({left})" if left else ""))
     return col
 
 

@@ -178,6 +178,12 @@ def test_collect_skips_unfinished_runs_and_refuses_mixed_scenario_settings(runs,
     (checked / "config.toml").write_text(conf.replace("order_checks = 0\n", "order_checks = 8\n", 1))
     col = collect([dirs["nc1"], checked])
     assert [r.path for r in col.runs] == [dirs["nc1"]] and any("order_checks" in n for n in col.notes)
+    # nothing usable: the one line says why each was left out (it used to blame impairment alone)
+    with pytest.raises(UserError) as exc:
+        collect([base / "extra" / "oc_drill", early])
+    msg = str(exc.value)
+    assert "1 skipped: the RSU was down" in msg or "1 skipped: robustness drill" in msg, msg
+    assert "1 skipped: no summary.json" in msg and "\n" not in msg, msg
 
 
 def test_report_errors_are_one_line(tmp_path, capsys):
