@@ -58,8 +58,13 @@ def view(run_dir: Path, print_only: bool = False) -> int:
     args = viewer_args([f.resolve() for f in files])
     if print_only or not has_display():
         names = _quoted([f.name for f in files])
-        print(f"No display here (DISPLAY/WAYLAND_DISPLAY unset): {len(files)} recording file(s) in {run_dir}.")
-        print("Copy them to a machine with a display and rerun-sdk==0.41.*, then run there:")
+        if has_display():  # --print-only
+            print(f"Viewer not started (--print-only): {len(files)} recording file(s) in {run_dir}. Here:")
+            print(f"  {_quoted(['rerun', *args])}")
+            print("Elsewhere: copy them to a machine with a display and rerun-sdk==0.41.*, then run there:")
+        else:
+            print(f"No display here (DISPLAY/WAYLAND_DISPLAY unset): {len(files)} recording file(s) in {run_dir}.")
+            print("Copy them to a machine with a display and rerun-sdk==0.41.*, then run there:")
         print(f"  rerun --bind {BIND_ADDRESS} {names}")
         print("(opt out of Rerun's usage analytics once with: rerun analytics disable)")
         print("Or serve a web viewer from here and tunnel it, e.g. ssh -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876:")

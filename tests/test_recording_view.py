@@ -98,3 +98,4 @@ def test_with_a_display_spawns_a_loopback_viewer_without_analytics(run_dir, tmp_
 def test_print_only_overrides_a_display(run_dir):
     proc = ecoramp("view", "--print-only", str(run_dir), env=headless_env(DISPLAY=":99"))
     assert proc.returncode == 0 and "rerun --bind 127.0.0.1" in proc.stdout
+    assert "No display here" not in proc.stdout and "(--print-only)" in proc.stdout  # there is one
