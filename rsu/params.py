@@ -12,7 +12,8 @@ V_DESIRED = 32.99  # m/s   desired mainline/merging speed, 73.8 mph
 V_RAMP_ENTRY = 14.98  # m/s ramp vehicles' speed entering the control zone, 33.5 mph
 ACC_MAX = 2.499  # m/s^2   Acc_max = 8.2 ft/s^2
 ACC_MIN = -2.987  # m/s^2  Acc_min = -9.8 ft/s^2
-GAP_HEADWAY = 2.0  # s     Gap_min = 2 s x v_i0 (v_i0: the follower's speed when its control began -- group formation, or the inflow hold of a held ramp leader)
+GAP_HEADWAY = 2.0  # s     Gap_min = 2 s x v_i0 (v_i0: the follower's speed when its control began:
+#                            group formation, or the inflow hold of a held ramp leader)
 MERGE_CAPACITY = 1800.0 / 3600.0  # veh/s/lane  merging-area capacity, 1800 pcu/h/ln
 
 # --- Fuel model, eq. 8: f = b0 + b1 v + b2 v^2 + b3 v^3 + a (c0 + c1 v + c2 v^2) ------------

@@ -45,7 +45,8 @@ from rsu import _kernels as kernels
 from rsu.belief import VehicleTable
 from rsu.controller import ControlConfig, Decision, GroupFormed, LeaderChanged, RampController, VehicleDropped
 
-CMD_VALIDITY_S = 0.3  # s; at 0.1 s periods a command (valid through its age 0.3 s) outlives three missed periods, then the agent falls back
+CMD_VALIDITY_S = 0.3  # s; valid through age 0.3 s: at 0.1 s periods a command outlives three missed ones,
+#                        then the agent falls back
 RELEASE_REPEAT_S = 2.0  # s; `release` is repeated each period this long: one lost would leave the agent
 #                         in fallback (or on its stale command) until it leaves the network
 BSM_EXPIRY_S = 3.0  # s; a vehicle silent this long leaves the table (the controller then drops it)
@@ -212,7 +213,8 @@ class RsuNode:
         self._stats_due = 0.0  # sim s of the next rsu_stats write (every STATS_EVERY_S, and at close)
         self.bsms: ImpairedSubscriber[Bsm] = ImpairedSubscriber(
             session, keys.all_bsm(site), None if spec.uplink.ideal else up_model, expect=Bsm,
-            clock="sim" if self.lockstep else "wall", wall=None if self.lockstep else self.clock, rejects=self.rejects, keep_dropped=bool(conf.get("record")),
+            clock="sim" if self.lockstep else "wall", wall=None if self.lockstep else self.clock,
+            rejects=self.rejects, keep_dropped=bool(conf.get("record")),
         )
         # lockstep: the commands of a step go out as a burst; let Zenoh batch them (realtime keeps express)
         self._cmd = PublisherPool(session, lambda vid: keys.cmd(site, vid), express=not self.lockstep)
