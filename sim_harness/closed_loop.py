@@ -213,6 +213,15 @@ def merge_rsu_stats(parts: list[dict]) -> dict:
     return out
 
 
+def vehicle_limits(run: RunContext) -> dict:
+    """The scenario's vehicle as both levels use it: desired speed (capped at the mainline's limit) and
+    acceleration limits. The RSU plans with them and the agents clip to them, so a plan's braking is
+    braking the car can do."""
+    veh = run.scenario.vehicle
+    return {"desired_speed": min(veh.desired_speed_mps, run.scenario.network.main_speed_mps),
+            "acc_min": -veh.decel_mps2, "acc_max": veh.accel_mps2}
+
+
 def rsu_config(run: RunContext) -> dict:
     """The RSU's configuration for a run: the scenario's zones (Fig. 1) in the ramp level's terms, its
     vehicle (desired speed, acceleration limits) and Gap_min headway, and the corridor level's inputs
@@ -225,12 +234,13 @@ def rsu_config(run: RunContext) -> dict:
         sched.append({"t0": t0, "t1": t0 + ph.duration_s, "q_main_per_lane": run.q_main_ln(mid) / 3600.0,
                       "q_suggested": max(run.q_suggested(mid), Q_SUGGESTED_FLOOR_VEH_H) / 3600.0})
         t0 += ph.duration_s
-    veh, v_des = run.scenario.vehicle, min(run.scenario.vehicle.desired_speed_mps, run.scenario.network.main_speed_mps)
+    veh = vehicle_limits(run)
+    v_des = veh["desired_speed"]
     control = {
         "dt": run.step_s,
         # the scenario's vehicle and Gap_min, as the world and the metrics see them
         "v_desired": v_des, "gap_ref_speed": v_des, "idm": {"v0": v_des},
-        "acc_max": veh.accel_mps2, "acc_min": -veh.decel_mps2, "safety_brake": veh.decel_mps2,
+        "acc_max": veh["acc_max"], "acc_min": veh["acc_min"], "safety_brake": -veh["acc_min"],
         "gap_headway": run.scenario.safety.gap_min_headway_s,
         "policy": run.options["policy"],
         "order_checks": run.options.get("order_checks", OptimalControlStrategy.OPTIONS["order_checks"][1]),
@@ -452,7 +462,8 @@ class OptimalControlStrategy(AgentDriven, Strategy):
             self._down_model = None if self.spec.downlink.ideal else link_models(self.spec, run.seed)[1]
             self._subs.append(Subscriber(s, keys.all_cmd(self.site), self._on_cmd_seen, expect=AccelCommand))
         self.agent_conf = {**common, "connect": [self.endpoint], "cmd_timeout_s": o["cmd_timeout_s"],
-                           "fallback": o["fallback"], "stats_file": str(self.out / AGENT_STATS_FILE)}
+                           "fallback": o["fallback"], "vehicle": vehicle_limits(run),
+                           "stats_file": str(self.out / AGENT_STATS_FILE)}
         (self.out / AGENT_STATS_FILE).unlink(missing_ok=True)
         self.rsu: subprocess.Popen | None = None
         self._start_rsu()

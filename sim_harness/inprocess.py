@@ -20,7 +20,7 @@ from rsu.process import TIME_EPS, RsuCore, event_record
 from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_of
 
 from .closed_loop import (AgentDriven, OptimalControlStrategy, check_control_options, impairment_from_options, rsu_config,
-                          sense_message)
+                          sense_message, vehicle_limits)
 from .strategies import RunContext, Strategy
 
 
@@ -55,7 +55,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
         self.up_counters, self.down_counters = LinkCounters(), LinkCounters()
         self.uplink = ImpairedInbox(None if spec.uplink.ideal else up, self.up_counters)
         self.downlink = None if spec.downlink.ideal else down
-        self.agent_cfg = {"cmd_timeout_s": o["cmd_timeout_s"], "fallback": o["fallback"]}
+        self.agent_cfg = {"cmd_timeout_s": o["cmd_timeout_s"], "fallback": o["fallback"], **vehicle_limits(run)}
         self.agents: dict[str, _Agent] = {}
         self.spawned = 0
         self._decisions = open(run.out_dir / "decisions.jsonl", "w")

@@ -47,6 +47,19 @@ def test_fresh_command_is_followed_and_clipped():
     assert core.decide(sense(5.1)).accel == ACC_MAX  # vehicle limits beat a wild command
 
 
+def test_a_runs_vehicle_limits_bound_commands_and_the_fallback():
+    """A scenario's vehicle brakes at 4 m/s^2 and accelerates at 3.5: the RSU plans with those limits, so
+    the agent applies them (it clipped to the paper's -2.987 / 2.499 whatever the run said), and its own
+    law stays inside them too."""
+    core = AgentCore(AgentConfig(vid="r000001", acc_min=-4.0, acc_max=3.5))
+    for seq, (a, applied) in enumerate([(-3.8, -3.8), (3.2, 3.2), (-9.0, -4.0), (9.0, 3.5)]):
+        core.on_command(cmd(seq, a, t=5.0 + 0.1 * seq), 5.0 + 0.1 * seq)
+        assert core.decide(sense(5.0 + 0.1 * seq)).accel == applied
+    slow = AgentCore(AgentConfig(vid="r000001", acc_min=-1.0, acc_max=0.5))
+    assert slow.decide(sense(1.0, v=25.0, gap=5.0, lv=10.0)).accel == -1.0  # IDM wants far more
+    assert slow.decide(sense(1.1, v=0.0)).accel == 0.5 < idm_by_hand(0.0, None, 0.0)
+
+
 def test_stale_command_falls_back_and_release_goes_autonomous():
     core = AgentCore(AgentConfig(vid="r000001", cmd_timeout_s=0.3))
     core.on_command(cmd(0, 1.0, t=5.0, valid=1.0), 5.0)

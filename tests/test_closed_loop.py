@@ -200,6 +200,25 @@ def test_pooled_placement_gives_byte_identical_trajectories(ideal, tmp_path):
     assert p["control"]["decisions"] == s["control"]["decisions"]
 
 
+def test_agents_apply_the_scenarios_acceleration_limits(tmp_path):
+    """A scenario whose cars accelerate at 3.5 m/s^2 and brake at 4: the RSU plans with these limits and
+    the agent processes apply its commands up to them (they clipped to the paper's 2.499 / -2.987, so the
+    RSU's safety filter counted on braking the agents never applied). Checked on SUMO's trajectories."""
+    base = (Path(__file__).parents[1] / "sim_harness" / "scenarios" / "scenario1.toml").read_text()
+    sc = tmp_path / "strong_brakes.toml"
+    sc.write_text(base + "\n[vehicle]\naccel_mps2 = 3.5\ndecel_mps2 = 4.0\n")
+    out = tmp_path / "run"
+    p = subprocess.run([*ECORAMP, "run", "--scenario", str(sc), "--strategy", "optimal_control", "--opt",
+                        "placement=pooled", "--duration", "30", "--seed", "3", "--no-record", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    traj = pq.read_table(out / "trajectories.parquet").to_pandas()
+    applied = traj[traj["mode"] == "commanded"]["cmd_accel"]
+    assert applied.between(-4.0, 3.5).all()
+    assert applied.max() > 2.499 + 0.5 and applied.min() < -2.987 - 0.5, (applied.min(), applied.max())
+    assert json.loads((out / "summary.json").read_text())["safety"]["collisions"] == 0
+
+
 def test_in_process_twin_reports_what_the_distributed_run_reports(ideal, tmp_path):
     """The in-process twin (same RsuCore and AgentCore, no Zenoh): the same trajectories, byte for
     byte, and the same V2X figures, age of information included."""

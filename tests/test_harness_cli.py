@@ -200,6 +200,10 @@ def test_a_scenario_sumo_refuses_is_one_line_and_keeps_the_previous_run(tmp_path
     (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--cmd-timeout", "nan"], "--cmd-timeout"),
     (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--cmd-timeout", "0"], "(0, 60]"),  # was 0.3, silently
     (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--seed", "-3"], "--seed"),
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--config-json", '{"vehicle": {"acc_min": 2}}'],
+     "error: vehicle.acc_min: expected a finite number, m/s^2 < 0"),
+    (["agent", "--connect", "tcp/127.0.0.1:9", "--vid", "m9", "--config-json", '{"vehicle": {"acc": 2}}'],
+     "error: vehicle: expected a table with keys among desired_speed, acc_min, acc_max"),
     (["rsu", "--config", "CONF:[1, 2]"], "a JSON object"),
     (["rsu", "--config", 'CONF:{"seed": "x"}'], "--config seed"),
     (["rsu", "--config", 'CONF:{"sede": 3}'], "--config sede"),

@@ -36,6 +36,10 @@ class AgentConfig:
     bsm_period_s: float = BSM_PERIOD_S
     fallback: bool = True
     desired_speed: float | None = None  # m/s; None: the IDM default (the paper's 73.8 mph)
+    # the vehicle's limits, the same the RSU plans with (a run passes its scenario's): the RSU's safety
+    # filter counts on the follower braking at -acc_min
+    acc_min: float = ACC_MIN  # m/s^2
+    acc_max: float = ACC_MAX  # m/s^2
 
 
 @dataclass(frozen=True)
@@ -105,13 +109,16 @@ class AgentCore:
             # the downlink's late count uses the same tolerance (messages.impairment)
             fresh = age <= self.cfg.cmd_timeout_s + DEADLINE_TOL_S and age <= cmd.valid_until - cmd.issued_at + DEADLINE_TOL_S
             if fresh or not self.cfg.fallback:
-                return self._count(Decision(_clip(cmd.accel), "commanded", cmd.seq, max(age, 0.0)))
+                return self._count(Decision(self._clip(cmd.accel), "commanded", cmd.seq, max(age, 0.0)))
             return self._count(Decision(self._own_law(sense), "fallback", -1, -1.0))
         return self._count(Decision(self._own_law(sense), "autonomous", -1, -1.0))
 
     def _own_law(self, s: Sensing) -> float:
         gap = s.leader_gap if s.leader_gap >= 0 else None
-        return _clip(idm_accel(s.speed, gap, s.speed - s.leader_speed, self._idm))
+        return self._clip(idm_accel(s.speed, gap, s.speed - s.leader_speed, self._idm))
+
+    def _clip(self, a: float) -> float:
+        return min(max(float(a), self.cfg.acc_min), self.cfg.acc_max)
 
     def _count(self, d: Decision) -> Decision:
         self.steps[d.mode] += 1
@@ -135,7 +142,3 @@ def bsm_from_sense(sense, seq: int, msg_cnt: int, temp_id: int, wall_time: float
 
 def sensing_of(sense) -> Sensing:
     return Sensing(sense.sim_time, sense.speed, sense.accel, sense.leader_gap, sense.leader_speed)
-
-
-def _clip(a: float) -> float:
-    return min(max(float(a), ACC_MIN), ACC_MAX)

@@ -37,6 +37,7 @@ DEFAULTS = {
     "impairment": None,
     "cmd_timeout_s": None,
     "fallback": True,
+    "vehicle": None,  # {desired_speed, acc_min, acc_max}, the run's scenario's (None: the paper's)
     "zenoh_config": None,
     "stats_file": None,
 }
@@ -91,6 +92,7 @@ def _cli(args: argparse.Namespace) -> int:
     if conf["cmd_timeout_s"] is not None:
         check_cmd_validity("--cmd-timeout", conf["cmd_timeout_s"])
     check_seed("--seed", conf["seed"])
+    _check_vehicle(conf["vehicle"])
     keys.check_id(conf["site"], "--site")
     if args.vid:
         keys.check_id(args.vid, "--vid")
@@ -101,8 +103,32 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
+_VEHICLE_KEYS = {"desired_speed": "m/s > 0", "acc_min": "m/s^2 < 0", "acc_max": "m/s^2 > 0"}
+
+
+def _check_vehicle(vehicle) -> None:
+    if vehicle is None:
+        return
+    if not isinstance(vehicle, dict) or not set(vehicle) <= set(_VEHICLE_KEYS):
+        raise UserError("vehicle", f"a table with keys among {', '.join(_VEHICLE_KEYS)}", vehicle)
+    for k, v in vehicle.items():
+        if not (_finite(v) and (v < 0 if k == "acc_min" else v > 0)):
+            raise UserError(f"vehicle.{k}", f"a finite number, {_VEHICLE_KEYS[k]}", v)
+
+
+def agent_config(conf: dict, vid: str):
+    """The `AgentConfig` of one vehicle from the process's configuration."""
     from vehicle_agent.core import CMD_TIMEOUT_S, AgentConfig
+
+    return AgentConfig(
+        vid=vid,
+        cmd_timeout_s=CMD_TIMEOUT_S if conf["cmd_timeout_s"] is None else conf["cmd_timeout_s"],
+        fallback=bool(conf["fallback"]),
+        **(conf["vehicle"] or {}),
+    )
+
+
+def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
     from vehicle_agent.node import AgentNode, PoolDriver
 
     spec = ImpairmentSpec.from_dict(conf.get("impairment"))
@@ -123,11 +149,7 @@ def run(conf: dict, vids: list[str], pool: str | None, lifeline: bool) -> int:
         driver = PoolDriver(session, conf["site"], pool, nodes, lock, clock=wall) if pooled else None
 
         def start(vid: str) -> None:
-            cfg = AgentConfig(
-                vid=vid,
-                cmd_timeout_s=CMD_TIMEOUT_S if conf["cmd_timeout_s"] is None else conf["cmd_timeout_s"],
-                fallback=bool(conf["fallback"]),
-            )
+            cfg = agent_config(conf, vid)
             with lock:  # the driver takes the lock too: it cannot batch the agent before it is registered
                 nodes[vid] = AgentNode(session, conf["site"], cfg, downlink, seed=int(conf["seed"]),
                                        clock_mode=conf["clock"], clock=wall, pooled=pooled,
