@@ -325,9 +325,13 @@ class Alinea(Strategy):
 
     @classmethod
     def check_options(cls, o: dict[str, Any]) -> None:
-        for key in cls.OPTIONS:  # (finite already: convert_option)
-            if o.get(key, 0.0) < 0:
-                raise UserError(f"--opt {key}", "a number > 0, or 0 for the scenario's value", o[key])
+        # the scenario's own [alinea] bounds (sim_harness.scenario), or 0 for its value; finite already (convert_option)
+        for key, ok, what in (("gain_veh_h", lambda v: v > 0, "> 0"),
+                              ("target_occupancy_pct", lambda v: 0 < v <= 100, "in (0, 100]"),
+                              ("interval_s", lambda v: v >= 1.0, ">= 1")):
+            v = o.get(key, 0.0)
+            if v != 0 and not ok(v):
+                raise UserError(f"--opt {key}", f"a number {what}, or 0 for the scenario's value", v)
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)

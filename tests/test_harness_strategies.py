@@ -187,6 +187,9 @@ def test_only_the_rsus_tick_of_the_awaited_step_answers_it():
     ("alinea", {"gain_veh_h": -5}, "--opt gain_veh_h", "0 for the scenario's"),
     ("alinea", {"interval_s": -1}, "--opt interval_s", "0 for the scenario's"),
     ("alinea", {"target_occupancy_pct": -3}, "--opt target_occupancy_pct", "0 for the scenario's"),
+    # the scenario's own [alinea] bounds (they passed: an occupancy of 150 %, a 0.05 s period)
+    ("alinea", {"target_occupancy_pct": 150}, "--opt target_occupancy_pct", "in (0, 100]"),
+    ("alinea", {"interval_s": 0.05}, "--opt interval_s", ">= 1"),
 ])
 def test_bad_option_values_fail_before_the_run_directory_is_touched(tmp_path, strategy, opt, field, words):
     """A typo aimed at an existing run directory must not clear it: every option check runs in
