@@ -99,3 +99,9 @@ def test_print_only_overrides_a_display(run_dir):
     proc = ecoramp("view", "--print-only", str(run_dir), env=headless_env(DISPLAY=":99"))
     assert proc.returncode == 0 and "rerun --bind 127.0.0.1" in proc.stdout
     assert "No display here" not in proc.stdout and "(--print-only)" in proc.stdout  # there is one
+    # the command for here is the one `view` starts (the bundled CLI, analytics off): it runs without the venv on PATH
+    from sim_harness.recording import rerun_cli
+
+    lines = proc.stdout.splitlines()
+    here = lines[lines.index(next(x for x in lines if x.endswith("Here:"))) + 1].split()
+    assert here[:2] == ["CI=1", rerun_cli()[0]] and Path(here[1]).is_file()
