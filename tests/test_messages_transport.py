@@ -353,7 +353,9 @@ def test_realtime_delays_are_sim_seconds_at_any_speed_factor():
             assert sub.wait_for({"a": 0}, 5.0)
             arrived = clock.now()
             due = sub.inbox.next_due()
-            assert due == pytest.approx(arrived + 0.2, abs=0.02)  # sim s on the run's clock
+            # sim s on the run's clock: taken in between the put and the test's wake-up (a bound, not a
+            # tolerance: at speed 4 a 0.02 s tolerance is 5 ms of wall time, a busy machine's scheduling delay)
+            assert t + 0.2 <= due <= arrived + 0.2
             got = []
             while not got:
                 got = sub.pop_due()
