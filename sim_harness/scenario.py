@@ -301,6 +301,8 @@ def _validate(sc: Scenario) -> None:
                               ("main_control", z.main_control, lo_m), ("merging_area", z.merging_area, 0.0)):
         if not (lo - 1e-9 <= a < b <= hi + 1e-9):
             raise UserError(f"zones.{name}", f"[start, end] with {lo:g} <= start < end <= {hi:g} (m, path coordinate)", [a, b])
+    if z.merging_area[0] != 0.0:  # (the RSU's merging area is [0, merge_length]: s = 0 is where it starts)
+        raise UserError("zones.merging_area", "[0, end]: the merging area starts at the merge point s=0", list(z.merging_area))
     if z.ramp_buffer[1] != z.ramp_control[0]:
         raise UserError("zones.ramp_buffer", f"to end where ramp_control starts ({z.ramp_control[0]:g})", list(z.ramp_buffer))
     if z.ramp_control[1] > 0 or z.main_control[1] > 0:

@@ -53,6 +53,8 @@ def _base():
     ({"vehicle": {"car_follow_model": "Wiedemann"}}, "vehicle.car_follow_model"),
     ({"zones": {"ramp_buffer": [-100.0, -500.0]}}, "zones.ramp_buffer"),
     ({"zones": {"merging_area": [0.0]}}, "zones.merging_area"),
+    # the RSU's merging area is [0, length] (it passed, and the RSU placed the lane end 50 m short)
+    ({"zones": {"merging_area": [50.0, 350.0]}}, "zones.merging_area"),
     ({"metering": {"min_rate_veh_h": 0.0}}, "metering.min_rate_veh_h"),
     ({"demand": {"min_headway_s": True}}, "demand.min_headway_s"),
     ({"colour": "red"}, "colour"),
