@@ -189,11 +189,13 @@ def collect(paths: list[str | Path]) -> Collected:
             skipped["order_checks"].append(d)
             continue
         dem = _demand_of(d)
+        if dem is not None:  # the step is part of the experiment too (a 0.05 s run is no seed of a 0.1 s one)
+            dem = f"{dem} step_s={r.get('step_s')}"
         first = demand.setdefault((run.scenario, run.duration_s), (dem, d)) if dem is not None else None
         if first is not None and dem != first[0]:
             raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "
-                            "scenario settings (config.toml [scenario]; give a changed copy of a scenario its own name)",
-                            f"{first[1]} and {d}, which differ")
+                            "scenario settings and one step (config.toml [scenario], summary.json run.step_s; give a "
+                            "changed copy of a scenario its own name)", f"{first[1]} and {d}, which differ")
         k = (run.scenario, run.strategy, run.policy, run.seed, run.duration_s)
         if k in seen:
             skipped["duplicate"].append(d)

@@ -164,6 +164,16 @@ def test_collect_skips_unfinished_runs_and_refuses_mixed_scenario_settings(runs,
         with pytest.raises(UserError, match="scenario settings") as exc:
             collect([dirs["nc1"], other])
         assert str(dirs["nc1"]) in str(exc.value) and str(other) in str(exc.value)
+    # another step length is another experiment too (it was a "duplicate" of the other seed's run, or
+    # sat beside it in one table)
+    fine = tmp_path / "nc2_fine"
+    shutil.copytree(dirs["nc2"], fine)
+    s = json.loads((fine / "summary.json").read_text())
+    s["run"]["step_s"] = 0.05
+    (fine / "summary.json").write_text(json.dumps(s))
+    with pytest.raises(UserError, match="one step") as exc:
+        collect([dirs["nc1"], fine])
+    assert str(dirs["nc1"]) in str(exc.value) and str(fine) in str(exc.value)
     # the same demand under another description is the same experiment
     same = tmp_path / "nc2_described"
     shutil.copytree(dirs["nc2"], same)
