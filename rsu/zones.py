@@ -30,13 +30,16 @@ from .merge_order import eta_to_merge
 
 __all__ = ["Zones", "main_buffer_length", "main_buffer_end", "ramp_leader", "mainline_density"]
 
+DENSITY_WINDOW_M = 1000.0  # m  lane-0 stretch before the merge over which d_main is measured (a run passes
+# min(this, its mainline's upstream length): a shorter network has no cars beyond it)
+
 
 @dataclass(frozen=True)
 class Zones:
     trigger_s: float = params.RAMP_TRIGGER_S  # m  downstream boundary of the ramp buffer
     ramp_buffer_len: float = params.RAMP_BUFFER_LEN  # m
     merge_length: float = params.MERGE_LENGTH  # m  merging area [0, merge_length]
-    density_window_m: float = 1000.0  # m          lane-0 window for measuring d_main
+    density_window_m: float = DENSITY_WINDOW_M  # m  lane-0 window for measuring d_main
     main_buffer_max_m: float = 2000.0  # m         cap on L_main
     main_buffer_end_s: float | None = None  # m    fixed mainline buffer end (None: ETA rule)
 

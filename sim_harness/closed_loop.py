@@ -51,6 +51,7 @@ from messages.session import Router, configured_endpoints, unbindable, zenoh_con
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
+from rsu.zones import DENSITY_WINDOW_M
 from rsu.process import recording_file as rsu_recording_file
 from rsu.process import stats_file as rsu_stats_file
 from vehicle_agent.node import TIME_EPS as CMD_TIME_EPS
@@ -101,6 +102,15 @@ def impairment_from_options(o: dict) -> ImpairmentSpec:
             "burst_len": o[f"{link}_burst_len"],
         }
     return ImpairmentSpec.from_dict(d, prefix="--opt")
+
+
+def check_control_step(o: dict, step_s: float) -> None:
+    """A command delayed on the downlink is taken in at a later step, so it is at least a step old when
+    applied: a timeout below the step would make every such command stale, and control all fallback."""
+    delayed = o.get("downlink_latency_ms", 0.0) > 0 or o.get("downlink_jitter_ms", 0.0) > 0
+    if delayed and o["cmd_timeout_s"] < step_s:
+        raise UserError("--opt cmd_timeout_s", f">= the step ({step_s:g} s) with a delayed downlink (a delayed "
+                        "command is a step old when the agent takes it in: none would be fresh)", o["cmd_timeout_s"])
 
 
 def check_control_options(o: dict) -> None:
@@ -249,6 +259,7 @@ def rsu_config(run: RunContext) -> dict:
             "ramp_buffer_len": z.ramp_buffer[1] - z.ramp_buffer[0],
             "merge_length": z.merging_area[1] - z.merging_area[0],
             "main_buffer_max_m": z.main_buffer_max_m,
+            "density_window_m": min(DENSITY_WINDOW_M, run.scenario.network.upstream_m),
         },
     }
     # a command is valid as long as the agents may use it: the RSU stamps valid_until = issued_at + this
@@ -408,6 +419,10 @@ class OptimalControlStrategy(AgentDriven, Strategy):
     @classmethod
     def check_options(cls, o: dict) -> None:
         check_control_options(o)
+
+    @classmethod
+    def check_step(cls, o: dict, step_s: float) -> None:
+        check_control_step(o, step_s)
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)

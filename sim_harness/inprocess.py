@@ -19,8 +19,8 @@ from messages.schema import Action
 from rsu.process import TIME_EPS, RsuCore, event_record
 from vehicle_agent.core import AgentConfig, AgentCore, bsm_from_sense, sensing_of
 
-from .closed_loop import (AgentDriven, OptimalControlStrategy, check_control_options, impairment_from_options, rsu_config,
-                          sense_message, vehicle_limits)
+from .closed_loop import (AgentDriven, OptimalControlStrategy, check_control_options, check_control_step,
+                          impairment_from_options, rsu_config, sense_message, vehicle_limits)
 from .strategies import RunContext, Strategy
 
 
@@ -43,6 +43,10 @@ class InProcessOptimalControl(AgentDriven, Strategy):
     @classmethod
     def check_options(cls, o: dict) -> None:
         check_control_options(o)
+
+    @classmethod
+    def check_step(cls, o: dict, step_s: float) -> None:
+        check_control_step(o, step_s)
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)

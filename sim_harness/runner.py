@@ -219,6 +219,7 @@ def run_scenario(
         raise UserError("--duration", "a positive number of seconds", duration_s)
     if not step_ok(step_s):
         raise UserError("--step", STEP_RULE, step_s)
+    cls.check_step(opts, step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
     preflight(scenario, sumo_extra)  # (a refused scenario leaves no directory behind)

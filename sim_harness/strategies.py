@@ -79,6 +79,10 @@ class Strategy:
     def check_against(cls, o: dict[str, Any], scenario) -> None:
         """Checks of resolved options against the scenario (UserError); before the run directory is touched."""
 
+    @classmethod
+    def check_step(cls, o: dict[str, Any], step_s: float) -> None:
+        """Checks of resolved options against the run's step (UserError); before the run directory is touched."""
+
     def start(self, world, run: RunContext) -> None:
         self.run = run
 

@@ -490,8 +490,8 @@ def _check_links(opts: dict[str, Any], where: dict[str, str]) -> None:
 _IMPAIRMENT_FIELDS = {"latency_s": "latency_ms", "jitter_s": "jitter_ms"}  # messages.impairment -> study
 
 
-def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str]) -> dict[str, Any]:
-    """Resolved options of one run (UserError names the study field that set a bad value)."""
+def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str], step_s: float) -> dict[str, Any]:
+    """Resolved options of one run at step `step_s` (UserError names the study field that set a bad value)."""
     from .closed_loop import impairment_from_options  # noqa: PLC0415
     from .strategies import load_strategy, resolve_options  # noqa: PLC0415
 
@@ -502,6 +502,7 @@ def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str]) -> dict[
         opts = resolve_options(cls, strategy, own)
         if "uplink_latency_ms" in cls.OPTIONS:
             impairment_from_options(opts)
+        cls.check_step(opts, step_s)  # (as run_scenario does: here, before the first run)
     except UserError as exc:
         # "--opt cmd_timeout_s" (strategies) or "--opt.uplink.latency_s" (messages.impairment)
         m = re.match(r"--opt[ .](\w+)(?:\.(\w+))?", exc.field)
@@ -530,7 +531,7 @@ def plan(study: Study) -> list[RunSpec]:
 
     def add(strategy: str, seed_i: int, raw: dict, where: dict, cls_rank: int) -> RunSpec:
         seed = study.seeds[seed_i]
-        opts = _resolve(strategy, raw, where)
+        opts = _resolve(strategy, raw, where, study.step_s)
         key = run_key(study, sc, strategy, seed, opts)
         if key not in runs:
             impaired = strategy in study.impaired

@@ -306,6 +306,37 @@ def test_the_rsu_plans_with_the_scenarios_vehicle_and_gap_min(tmp_path):
     assert got.search_config().gap_headway == 1.5  # what the search and the tracker check
 
 
+def test_the_rsu_measures_mainline_density_over_the_modelled_mainline(tmp_path):
+    """d_main's window is no longer than the network's upstream mainline: 1000 m over a 600 m one read
+    40 % low, and made eq. 4's mainline buffer too long."""
+    from sim_harness.closed_loop import rsu_config
+
+    def zones(sc):
+        ctx = S.RunContext(sc, 1, tmp_path, "r", "optimal_control", 60.0, 0.1, {"policy": "optimal"})
+        return rsu_config(ctx)["control"]["zones"]
+
+    base = load_scenario("scenario1")
+    assert zones(base)["density_window_m"] == 1000.0  # the paper's (1500 m modelled)
+    assert zones(replace(base, network=replace(base.network, upstream_m=600.0)))["density_window_m"] == 600.0
+
+
+def test_a_timeout_below_the_step_is_refused_on_a_delayed_downlink(tmp_path):
+    """At --step 0.5 a command delayed 10 ms is taken in at the next step, 0.5 s old: with the 0.3 s
+    timeout every one was stale and control all fallback. Refused before the directory is touched."""
+    (tmp_path / "summary.json").write_text("{\"previous\": true}")
+    for strategy in ("optimal_control", "optimal_control_inproc"):
+        with pytest.raises(UserError) as exc:
+            run_scenario(load_scenario("scenario1"), strategy, 1, tmp_path, duration_s=5.0, step_s=0.5,
+                         options={"downlink_latency_ms": 10.0})
+        assert exc.value.field == "--opt cmd_timeout_s" and ">= the step (0.5 s)" in exc.value.expected
+        assert exc.value.got == 0.3
+    assert (tmp_path / "summary.json").read_text() == "{\"previous\": true}"
+    for opts, step in (({"downlink_latency_ms": 10.0, "cmd_timeout_s": 0.5}, 0.5), ({}, 0.5),
+                       ({"downlink_jitter_ms": 10.0}, 0.1)):
+        S.load_strategy("optimal_control").check_step(S.resolve_options(S.load_strategy("optimal_control"),
+                                                                        "optimal_control", opts), step)
+
+
 @pytest.mark.parametrize(("word", "value"), [(w, yes) for pair in S._BOOL_WORDS for w, yes in zip(pair, (True, False))]
                          + [("TRUE", True), ("Off", False)])
 def test_every_boolean_word_the_message_offers_is_taken(word, value):

@@ -87,6 +87,9 @@ def test_bad_sweep_field_is_named(tmp_path, extra, field, fragment):
         (BASE + "workers = 2.5\n", "options.workers"),
         (BASE + "uplink_latency_ms = true\n", "options.uplink_latency_ms"),
         (BASE.replace('placement = "pooled"', "placement = 3"), "options.placement"),
+        # a timeout below the step on a delayed downlink: every command stale (refused once per run, after it started)
+        (BASE.replace("duration_s = 30", "duration_s = 30\nstep_s = 0.5") + "[sweep]\nlatency_ms = [0, 100]\n",
+         "options.cmd_timeout_s"),
         (BASE.replace("[study]", "[study]\nwork = 1"), "study.work"),
         ("[study\n", None),
     ],
