@@ -105,12 +105,13 @@ def impairment_from_options(o: dict) -> ImpairmentSpec:
 
 
 def check_control_step(o: dict, step_s: float) -> None:
-    """A command delayed on the downlink is taken in at a later step, so it is at least a step old when
-    applied: a timeout below the step would make every such command stale, and control all fallback."""
+    """In lockstep a command delayed on the downlink is taken in at a later step, so it is at least a step
+    old when applied: a timeout below the step would make every such command stale, and control all
+    fallback. (In realtime an agent acts again as soon as a command is due, at its downlink age.)"""
     delayed = o.get("downlink_latency_ms", 0.0) > 0 or o.get("downlink_jitter_ms", 0.0) > 0
-    if delayed and o["cmd_timeout_s"] < step_s:
-        raise UserError("--opt cmd_timeout_s", f">= the step ({step_s:g} s) with a delayed downlink (a delayed "
-                        "command is a step old when the agent takes it in: none would be fresh)", o["cmd_timeout_s"])
+    if delayed and o.get("clock", "lockstep") == "lockstep" and o["cmd_timeout_s"] < step_s:
+        raise UserError("--opt cmd_timeout_s", f">= the step ({step_s:g} s) with a delayed downlink in lockstep (a "
+                        "delayed command is a step old when the agent takes it in: none would be fresh)", o["cmd_timeout_s"])
 
 
 def check_control_options(o: dict) -> None:

@@ -141,8 +141,9 @@ def _demand_of(run_dir: Path) -> str | None:
 def collect(paths: list[str | Path]) -> Collected:
     """Finished, unimpaired runs under the given paths (one per scenario/strategy/seed/duration).
 
-    Two runs of one scenario name and duration must have the same scenario settings (a changed
-    copy of a scenario file, or phases scaled in one and cut in the other, is another experiment)."""
+    Two runs of one scenario name and duration must have the same scenario settings and step (a
+    changed copy of a scenario file, phases scaled in one and cut in the other, or another step
+    length, is another experiment)."""
     found: list[Path] = []
     unfinished: list[Path] = []
     for p in paths:
@@ -160,7 +161,7 @@ def collect(paths: list[str | Path]) -> Collected:
             raise UserError("RUN_DIR", "a run directory with summary.json, or a folder holding run directories", str(p))
     col = Collected()
     seen: dict[tuple, Path] = {}
-    demand: dict[tuple[str, float], tuple[str | None, Path]] = {}
+    demand: dict[tuple[str, str, float], tuple[object, Path]] = {}  # (what, scenario, duration) -> first value
     skipped = {"partial": [], "impaired": [], "drill": [], "rsu_down": [], "order_checks": [], "duplicate": [],
                "unreadable": [], "unfinished": unfinished}
     for d in dict.fromkeys(found):
@@ -188,14 +189,14 @@ def collect(paths: list[str | Path]) -> Collected:
         if _strategy_options(d).get("order_checks", 0):
             skipped["order_checks"].append(d)
             continue
-        dem = _demand_of(d)
-        if dem is not None:  # the step is part of the experiment too (a 0.05 s run is no seed of a 0.1 s one)
-            dem = f"{dem} step_s={r.get('step_s')}"
-        first = demand.setdefault((run.scenario, run.duration_s), (dem, d)) if dem is not None else None
-        if first is not None and dem != first[0]:
-            raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "
-                            "scenario settings and one step (config.toml [scenario], summary.json run.step_s; give a "
-                            "changed copy of a scenario its own name)", f"{first[1]} and {d}, which differ")
+        # the step is part of the experiment too (a 0.05 s run is no seed of a 0.1 s one)
+        step = r.get("step_s", _config(d).get("run", {}).get("step_s"))
+        for what, value in (("scenario settings", _demand_of(d)), ("step", step)):
+            first = demand.setdefault((what, run.scenario, run.duration_s), (value, d)) if value is not None else None
+            if first is not None and value != first[0]:
+                raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "
+                                "scenario settings and one step (config.toml [scenario], summary.json run.step_s; give "
+                                "a changed copy of a scenario its own name)", f"{first[1]} and {d}, which differ ({what})")
         k = (run.scenario, run.strategy, run.policy, run.seed, run.duration_s)
         if k in seen:
             skipped["duplicate"].append(d)

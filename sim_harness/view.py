@@ -60,8 +60,8 @@ def view(run_dir: Path, print_only: bool = False) -> int:
         names = _quoted([f.name for f in files])
         if has_display():  # --print-only
             print(f"Viewer not started (--print-only): {len(files)} recording file(s) in {run_dir}. Here:")
-            # what `ecoramp view` would start: the bundled CLI (no venv on PATH needed), analytics off
-            print(f"  CI=1 {_quoted([*rerun_cli(), *args])}")
+            # what `ecoramp view` would start: the bundled CLI (no venv on PATH needed), analytics off (rerun_cli_env)
+            print(f"  env -u FORCE_RERUN_ANALYTICS CI=1 {_quoted([*rerun_cli(), *args])}")
             print("Elsewhere: copy them to a machine with a display and rerun-sdk==0.41.*, then run there:")
         else:
             print(f"No display here (DISPLAY/WAYLAND_DISPLAY unset): {len(files)} recording file(s) in {run_dir}.")

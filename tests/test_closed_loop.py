@@ -203,7 +203,11 @@ def test_pooled_placement_gives_byte_identical_trajectories(ideal, tmp_path):
 def test_agents_apply_the_scenarios_acceleration_limits(tmp_path):
     """A scenario whose cars accelerate at 3.5 m/s^2 and brake at 4: the RSU plans with these limits and
     the agent processes apply its commands up to them (they clipped to the paper's 2.499 / -2.987, so the
-    RSU's safety filter counted on braking the agents never applied). Checked on SUMO's trajectories."""
+    RSU's safety filter counted on braking the agents never applied). Checked on SUMO's own accelerations;
+    the in-process twin, given the same scenario, drives the same trajectories byte for byte."""
+    from sim_harness.runner import run_scenario
+    from sim_harness.scenario import load_scenario
+
     base = (Path(__file__).parents[1] / "sim_harness" / "scenarios" / "scenario1.toml").read_text()
     sc = tmp_path / "strong_brakes.toml"
     sc.write_text(base + "\n[vehicle]\naccel_mps2 = 3.5\ndecel_mps2 = 4.0\n")
@@ -213,10 +217,13 @@ def test_agents_apply_the_scenarios_acceleration_limits(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     traj = pq.read_table(out / "trajectories.parquet").to_pandas()
-    applied = traj[traj["mode"] == "commanded"]["cmd_accel"]
-    assert applied.between(-4.0, 3.5).all()
-    assert applied.max() > 2.499 + 0.5 and applied.min() < -2.987 - 0.5, (applied.min(), applied.max())
+    sumo = traj[traj["mode"] == "commanded"]["accel"]  # SUMO's, of vehicles on their agents' commands
+    assert sumo.between(-4.0 - 1e-6, 3.5 + 1e-6).all()
+    assert sumo.max() > 2.499 + 0.4 and sumo.min() < -2.987 - 0.4, (sumo.min(), sumo.max())
     assert json.loads((out / "summary.json").read_text())["safety"]["collisions"] == 0
+    twin = tmp_path / "twin"
+    run_scenario(load_scenario(str(sc)), "optimal_control_inproc", 3, twin, duration_s=30.0, progress=False, record=False)
+    assert (twin / "trajectories.parquet").read_bytes() == (out / "trajectories.parquet").read_bytes()
 
 
 def test_in_process_twin_reports_what_the_distributed_run_reports(ideal, tmp_path):

@@ -331,8 +331,10 @@ def test_a_timeout_below_the_step_is_refused_on_a_delayed_downlink(tmp_path):
         assert exc.value.field == "--opt cmd_timeout_s" and ">= the step (0.5 s)" in exc.value.expected
         assert exc.value.got == 0.3
     assert (tmp_path / "summary.json").read_text() == "{\"previous\": true}"
+    # passed: a timeout of a step, no delay, jitter at the default step, and realtime (an agent acts again as
+    # soon as a command is due, at its downlink age)
     for opts, step in (({"downlink_latency_ms": 10.0, "cmd_timeout_s": 0.5}, 0.5), ({}, 0.5),
-                       ({"downlink_jitter_ms": 10.0}, 0.1)):
+                       ({"downlink_jitter_ms": 10.0}, 0.1), ({"downlink_latency_ms": 10.0, "clock": "realtime"}, 0.5)):
         S.load_strategy("optimal_control").check_step(S.resolve_options(S.load_strategy("optimal_control"),
                                                                         "optimal_control", opts), step)
 

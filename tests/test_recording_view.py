@@ -104,4 +104,4 @@ def test_print_only_overrides_a_display(run_dir):
 
     lines = proc.stdout.splitlines()
     here = lines[lines.index(next(x for x in lines if x.endswith("Here:"))) + 1].split()
-    assert here[:2] == ["CI=1", rerun_cli()[0]] and Path(here[1]).is_file()
+    assert here[:5] == ["env", "-u", "FORCE_RERUN_ANALYTICS", "CI=1", rerun_cli()[0]] and Path(here[4]).is_file()

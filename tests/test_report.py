@@ -173,7 +173,19 @@ def test_collect_skips_unfinished_runs_and_refuses_mixed_scenario_settings(runs,
     (fine / "summary.json").write_text(json.dumps(s))
     with pytest.raises(UserError, match="one step") as exc:
         collect([dirs["nc1"], fine])
-    assert str(dirs["nc1"]) in str(exc.value) and str(fine) in str(exc.value)
+    assert str(dirs["nc1"]) in str(exc.value) and str(fine) in str(exc.value) and "(step)" in str(exc.value)
+    (fine / "config.toml").write_text("not toml [")  # the step is compared without a readable config.toml too
+    with pytest.raises(UserError, match=r"which differ \(step\)"):
+        collect([dirs["nc1"], fine])
+    del s["run"]["step_s"]  # and taken from config.toml when summary.json lacks it
+    (fine / "summary.json").write_text(json.dumps(s))
+    shutil.copy(dirs["nc2"] / "config.toml", fine / "config.toml")
+    assert sorted(r.seed for r in collect([dirs["nc1"], fine]).runs) == [1, 2]
+    conf = (fine / "config.toml").read_text()
+    assert "step_s = 0.1\n" in conf
+    (fine / "config.toml").write_text(conf.replace("step_s = 0.1\n", "step_s = 0.05\n", 1))
+    with pytest.raises(UserError, match=r"which differ \(step\)"):
+        collect([dirs["nc1"], fine])
     # the same demand under another description is the same experiment
     same = tmp_path / "nc2_described"
     shutil.copytree(dirs["nc2"], same)

@@ -118,7 +118,7 @@ class AgentCore:
         return self._clip(idm_accel(s.speed, gap, s.speed - s.leader_speed, self._idm))
 
     def _clip(self, a: float) -> float:
-        return min(max(float(a), self.cfg.acc_min), self.cfg.acc_max)
+        return float(min(max(float(a), self.cfg.acc_min), self.cfg.acc_max))
 
     def _count(self, d: Decision) -> Decision:
         self.steps[d.mode] += 1
