@@ -51,9 +51,9 @@ from messages.session import Router, configured_endpoints, unbindable, zenoh_con
 from messages.transport import Publisher, PublisherPool, Subscriber
 
 from rsu.params import GAP_REF_MARGIN
-from rsu.zones import DENSITY_WINDOW_M
 from rsu.process import recording_file as rsu_recording_file
 from rsu.process import stats_file as rsu_stats_file
+from rsu.zones import DENSITY_WINDOW_M
 from vehicle_agent.node import TIME_EPS as CMD_TIME_EPS
 
 from .interrupts import signals_held
