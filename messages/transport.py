@@ -263,7 +263,7 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
                 return
             msg = got[1]
             stream, seq, sent, deadline = stream_meta(msg)
-            if self.wall is not None and self.clock == "wall":
+            if self.clock == "wall":
                 now = self.wall.now()
                 deadline = None if deadline is None else now + (deadline - sent)
                 sent = now
@@ -282,7 +282,7 @@ class ImpairedSubscriber(_Decoding, Generic[M]):
     def pop_due(self, now: float | None = None) -> list[M]:
         """Messages due at `now` (sim s; for clock "wall" the default is the wall clock's now)."""
         if now is None:
-            if self.wall is None or self.clock == "sim":
+            if self.clock == "sim":
                 raise ValueError("pop_due needs `now` (sim time) with clock 'sim'")
             now = self.wall.now()
         return self.inbox.pop_due(now)

@@ -30,8 +30,8 @@ from .merge_order import eta_to_merge
 
 __all__ = ["Zones", "main_buffer_length", "main_buffer_end", "ramp_leader", "mainline_density"]
 
-DENSITY_WINDOW_M = 1000.0  # m  lane-0 stretch before the merge over which d_main is measured (a run passes
-# min(this, its mainline's upstream length): a shorter network has no cars beyond it)
+DENSITY_WINDOW_M = 1000.0  # m  lane-0 stretch before the merge over which d_main is measured
+#                            (a run passes min(this, its mainline's upstream length))
 
 
 @dataclass(frozen=True)

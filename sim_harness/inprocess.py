@@ -45,7 +45,7 @@ class InProcessOptimalControl(AgentDriven, Strategy):
         check_control_options(o)
 
     @classmethod
-    def check_step(cls, o: dict, step_s: float) -> None:
+    def check_run(cls, o: dict, scenario, step_s: float) -> None:
         check_control_step(o, step_s)
 
     def start(self, world, run: RunContext) -> None:

@@ -93,12 +93,13 @@ def _impaired(summary: dict) -> bool:
 DRILL_OPTIONS = ("kill_agent_at", "freeze_agent_at", "kill_rsu_at")  # optimal_control's robustness drills
 
 
-def _drill(run_dir: Path, summary: dict) -> bool:
-    """A robustness drill (a killed or frozen agent, a killed RSU): not the paper's experiment."""
+def _drill(config: dict, summary: dict) -> bool:
+    """A robustness drill (a killed or frozen agent, a killed RSU): not the paper's experiment.
+    `config`: the run's config.toml (_config)."""
     rb = summary.get("robustness") or {}
     if rb.get("kills") or (rb.get("rsu_restarts") or 0) > 0:
         return True
-    opts = _strategy_options(run_dir)
+    opts = _strategy_options(config)
     return any(isinstance(opts.get(k), (int, float)) and opts[k] >= 0 for k in DRILL_OPTIONS)
 
 
@@ -110,9 +111,9 @@ def _config(run_dir: Path) -> dict:
         return {}
 
 
-def _strategy_options(run_dir: Path) -> dict:
-    """The run's resolved strategy options, from its config.toml ({} if unreadable)."""
-    return _config(run_dir).get("strategy_options", {})
+def _strategy_options(config: dict) -> dict:
+    """The run's resolved strategy options, from its config.toml (_config)."""
+    return config.get("strategy_options", {})
 
 
 def _rsu_down(summary: dict) -> bool:
@@ -120,19 +121,19 @@ def _rsu_down(summary: dict) -> bool:
     return ((summary.get("robustness") or {}).get("rsu_down_steps") or 0) > 0
 
 
-def _policy(run_dir: Path, summary: dict) -> str:
+def _policy(config: dict, summary: dict) -> str:
     if not summary.get("run", {}).get("strategy", "").startswith("optimal_control"):
         return ""
     pol = summary.get("control", {}).get("policy")
     if pol:
         return pol
-    return _strategy_options(run_dir).get("policy", "optimal")
+    return _strategy_options(config).get("policy", "optimal")
 
 
-def _demand_of(run_dir: Path) -> str | None:
+def _demand_of(config: dict) -> str | None:
     """The run's scenario settings as config.toml resolved them ([scenario], phases scaled or not,
     without its description), as one comparable string; None when config.toml cannot be read."""
-    sc = _config(run_dir).get("scenario")
+    sc = config.get("scenario")
     if not isinstance(sc, dict):
         return None
     return json.dumps({k: v for k, v in sc.items() if k != "description"}, sort_keys=True)
@@ -168,7 +169,8 @@ def collect(paths: list[str | Path]) -> Collected:
         try:
             s = json.loads((d / "summary.json").read_text())
             r = s["run"]
-            run = Run(d, s, str(r["scenario"]), str(r["strategy"]), _policy(d, s), int(r["seed"]),
+            cfg = _config(d)
+            run = Run(d, s, str(r["scenario"]), str(r["strategy"]), _policy(cfg, s), int(r["seed"]),
                       float(r["duration_s"]))
             s["metrics"]["overall"]  # noqa: B018 -- must exist
         except (OSError, ValueError, KeyError, TypeError):
@@ -180,18 +182,18 @@ def collect(paths: list[str | Path]) -> Collected:
         if _impaired(s):
             skipped["impaired"].append(d)
             continue
-        if _drill(d, s):
+        if _drill(cfg, s):
             skipped["drill"].append(d)
             continue
         if _rsu_down(s):
             skipped["rsu_down"].append(d)
             continue
-        if _strategy_options(d).get("order_checks", 0):
+        if _strategy_options(cfg).get("order_checks", 0):
             skipped["order_checks"].append(d)
             continue
         # the step is part of the experiment too (a 0.05 s run is no seed of a 0.1 s one)
-        step = r.get("step_s", _config(d).get("run", {}).get("step_s"))
-        for what, value in (("scenario settings", _demand_of(d)), ("step", step)):
+        step = r.get("step_s", cfg.get("run", {}).get("step_s"))
+        for what, value in (("scenario settings", _demand_of(cfg)), ("step", step)):
             first = demand.setdefault((what, run.scenario, run.duration_s), (value, d)) if value is not None else None
             if first is not None and value != first[0]:
                 raise UserError("RUN_DIR", f"runs of scenario {run.scenario!r} ({run.duration_s:g} s) with one set of "

@@ -213,13 +213,12 @@ def run_scenario(
     """
     cls = load_strategy(strategy)
     opts = resolve_options(cls, strategy, options or {})
-    cls.check_against(opts, scenario)
     duration = float(duration_s if duration_s is not None else scenario.total_s)
     if not duration > 0:
         raise UserError("--duration", "a positive number of seconds", duration_s)
     if not step_ok(step_s):
         raise UserError("--step", STEP_RULE, step_s)
-    cls.check_step(opts, step_s)
+    cls.check_run(opts, scenario, step_s)
     n_steps = int(round(duration / step_s))
     out_dir = Path(out_dir)
     preflight(scenario, sumo_extra)  # (a refused scenario leaves no directory behind)

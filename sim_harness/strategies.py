@@ -76,12 +76,9 @@ class Strategy:
         """Cross-value checks of resolved options (UserError); runs before the run directory is touched."""
 
     @classmethod
-    def check_against(cls, o: dict[str, Any], scenario) -> None:
-        """Checks of resolved options against the scenario (UserError); before the run directory is touched."""
-
-    @classmethod
-    def check_step(cls, o: dict[str, Any], step_s: float) -> None:
-        """Checks of resolved options against the run's step (UserError); before the run directory is touched."""
+    def check_run(cls, o: dict[str, Any], scenario, step_s: float) -> None:
+        """Checks of resolved options against the run's scenario and step (UserError); before the run
+        directory is touched."""
 
     def start(self, world, run: RunContext) -> None:
         self.run = run
@@ -266,7 +263,8 @@ class RampMetering(Strategy):
 
     def start(self, world, run: RunContext) -> None:
         super().start(world, run)
-        self.check_against(run.options, run.scenario)  # (run_scenario has; a RunContext built by hand may not have)
+        # (run_scenario has; a RunContext built by hand may not have)
+        self.check_run(run.options, run.scenario, run.step_s)
         self.fixed = float(run.options.get("rate_veh_h", 0.0))
         m = run.scenario.metering
         self.meter = RampMeter(world, self._rate(0.0), m.green_max_s)
@@ -274,7 +272,7 @@ class RampMetering(Strategy):
         self.rate_log: list[tuple[float, float]] = [(0.0, self.meter.rate)]
 
     @classmethod
-    def check_against(cls, o: dict[str, Any], scenario) -> None:
+    def check_run(cls, o: dict[str, Any], scenario, step_s: float) -> None:
         fixed, m = float(o.get("rate_veh_h", 0.0)), scenario.metering
         if fixed and not m.min_rate_veh_h <= fixed <= m.max_rate_veh_h:
             raise UserError("--opt rate_veh_h", f"0 (follow q_suggested) or a rate in [{m.min_rate_veh_h:g}, "

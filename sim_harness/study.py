@@ -490,8 +490,9 @@ def _check_links(opts: dict[str, Any], where: dict[str, str]) -> None:
 _IMPAIRMENT_FIELDS = {"latency_s": "latency_ms", "jitter_s": "jitter_ms"}  # messages.impairment -> study
 
 
-def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str], step_s: float) -> dict[str, Any]:
-    """Resolved options of one run at step `step_s` (UserError names the study field that set a bad value)."""
+def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str], scenario, step_s: float) -> dict[str, Any]:
+    """Resolved options of one run of `scenario` at step `step_s` (UserError names the study field that set a
+    bad value)."""
     from .closed_loop import impairment_from_options  # noqa: PLC0415
     from .strategies import load_strategy, resolve_options  # noqa: PLC0415
 
@@ -502,7 +503,7 @@ def _resolve(strategy: str, raw: dict[str, Any], where: dict[str, str], step_s: 
         opts = resolve_options(cls, strategy, own)
         if "uplink_latency_ms" in cls.OPTIONS:
             impairment_from_options(opts)
-        cls.check_step(opts, step_s)  # (as run_scenario does: here, before the first run)
+        cls.check_run(opts, scenario, step_s)  # (as run_scenario does: here, before the first run)
     except UserError as exc:
         # "--opt cmd_timeout_s" (strategies) or "--opt.uplink.latency_s" (messages.impairment)
         m = re.match(r"--opt[ .](\w+)(?:\.(\w+))?", exc.field)
@@ -531,7 +532,7 @@ def plan(study: Study) -> list[RunSpec]:
 
     def add(strategy: str, seed_i: int, raw: dict, where: dict, cls_rank: int) -> RunSpec:
         seed = study.seeds[seed_i]
-        opts = _resolve(strategy, raw, where, study.step_s)
+        opts = _resolve(strategy, raw, where, sc, study.step_s)
         key = run_key(study, sc, strategy, seed, opts)
         if key not in runs:
             impaired = strategy in study.impaired
@@ -694,7 +695,8 @@ def _raise_interrupt(signum, frame):
 def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resume: bool,
             progress: str = "bar") -> tuple[dict[str, tuple[str, str]], bool]:
     """Run what is not finished, `workers` at a time. Returns ({key: (status, error)}, interrupted).
-    progress: "bar" (tqdm, one bar for the whole study), "lines" (one line per finished run: logs), "off"."""
+    progress: "bar" (tqdm, one bar for the whole study), "lines" (one line per finished run: logs), "off".
+    A KeyboardInterrupt stops it cleanly (`main` makes SIGTERM raise one too)."""
     journal = _Journal(out / "journal.jsonl")
     status: dict[str, tuple[str, str]] = {}
     todo: list[RunSpec] = []
@@ -716,7 +718,6 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
     running: list[_Child] = []
     interrupted = False
 
-    old_term = signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM stops the study like Ctrl-C
     queue = list(todo)
     try:
         while queue or running:
@@ -771,7 +772,6 @@ def execute(study: Study, runs: list[RunSpec], out: Path, *, workers: int, resum
             status[ch.run.key] = (st, err)
             journal.write("interrupted" if st == "pending" else st, ch.run, error=err or None)
     finally:
-        signal.signal(signal.SIGTERM, old_term)
         bar.close()
     for run in runs:  # a run that finished while the study was being stopped is finished
         if status[run.key][0] == "pending" and _finished(out / "runs" / run.label):

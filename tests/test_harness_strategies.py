@@ -335,8 +335,8 @@ def test_a_timeout_below_the_step_is_refused_on_a_delayed_downlink(tmp_path):
     # soon as a command is due, at its downlink age)
     for opts, step in (({"downlink_latency_ms": 10.0, "cmd_timeout_s": 0.5}, 0.5), ({}, 0.5),
                        ({"downlink_jitter_ms": 10.0}, 0.1), ({"downlink_latency_ms": 10.0, "clock": "realtime"}, 0.5)):
-        S.load_strategy("optimal_control").check_step(S.resolve_options(S.load_strategy("optimal_control"),
-                                                                        "optimal_control", opts), step)
+        cls = S.load_strategy("optimal_control")
+        cls.check_run(S.resolve_options(cls, "optimal_control", opts), load_scenario("scenario1"), step)
 
 
 @pytest.mark.parametrize(("word", "value"), [(w, yes) for pair in S._BOOL_WORDS for w, yes in zip(pair, (True, False))]

@@ -218,13 +218,13 @@ def test_report_errors_are_one_line(tmp_path, capsys):
 
 
 def test_drills_are_known_by_their_options_or_their_traces(tmp_path):
-    from sim_harness.report import _drill, _rsu_down
+    from sim_harness.report import _config, _drill, _rsu_down
 
     (tmp_path / "config.toml").write_text("[strategy_options]\nkill_rsu_at = -1.0\nkill_agent_at = 20.0\n")
-    assert _drill(tmp_path, {"robustness": {"kills": [], "rsu_restarts": 0}})
+    assert _drill(_config(tmp_path), {"robustness": {"kills": [], "rsu_restarts": 0}})
     (tmp_path / "config.toml").write_text("[strategy_options]\nkill_rsu_at = -1.0\nkill_agent_at = -1.0\n")
-    assert not _drill(tmp_path, {"robustness": {"kills": [], "rsu_restarts": 0, "rsu_down_steps": 0}})
-    assert _drill(tmp_path, {"robustness": {"kills": [{"vid": "r1"}]}})
+    assert not _drill(_config(tmp_path), {"robustness": {"kills": [], "rsu_restarts": 0, "rsu_down_steps": 0}})
+    assert _drill(_config(tmp_path), {"robustness": {"kills": [{"vid": "r1"}]}})
     # an RSU that died on its own is no drill, but not the paper's experiment either
     down = {"robustness": {"kills": [], "rsu_restarts": 0, "rsu_down_steps": 40}}
-    assert not _drill(tmp_path, down) and _rsu_down(down)
+    assert not _drill(_config(tmp_path), down) and _rsu_down(down)
